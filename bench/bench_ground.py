@@ -26,6 +26,8 @@ import sys
 import time
 from pathlib import Path
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
+
 import numpy as np
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, also for the CSF reference package (OpenMP)

@@ -10,6 +10,8 @@ run, with medians over --repeat runs:
   file after another, one core;
 * serial: the whole pipeline (read → noise → SMRF → DSM/DTM/CHM → Zarr) on one core, every
   chunk in this process (service.job.run_serial), and the per-stage seconds;
+* with ``morphology`` in --products, also the same job without it, in each run, and
+  the time the morphology layers add (target: <= 30 %);
 * dask: the same job through `pointmill run` machinery on a LocalCluster of --workers
   single-threaded processes (wall time, cluster start excluded).
 
@@ -26,6 +28,8 @@ import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 import laspy
 import numpy as np
@@ -82,8 +86,9 @@ def main(argv=None) -> int:
     if args.no_noise:
         base["noise"] = {"enabled": False}
 
-    dec, ser, dsk = [], [], []
+    dec, ser, dsk, without = [], [], [], []
     stages = defaultdict(list)
+    stages_without = defaultdict(list)
     n_points = 0
     n_chunks = 0
     for i in range(args.repeat):
@@ -102,6 +107,21 @@ def main(argv=None) -> int:
         for k, v in tot.items():
             stages[k].append(v)
         print(f"run {i}: decode {t:.2f} s, serial pipeline {ser[-1]:.2f} s", file=sys.stderr)
+        if "morphology" in base["products"]:
+            # the same job without the morphology layers, in the same run: what they add
+            reader.CACHE.clear()
+            plain = [p for p in base["products"] if p != "morphology"]
+            spec = JobSpec.parse({**base, "products": plain, "output": str(work / f"plain{i}.zarr")})
+            t0 = time.perf_counter()
+            res0 = run_serial(spec)
+            without.append(time.perf_counter() - t0)
+            tot0 = defaultdict(float)
+            for r in res0:
+                for k, v in r.timings.items():
+                    tot0[k] += v
+            for k, v in tot0.items():
+                stages_without[k].append(v)
+            print(f"run {i}: serial pipeline without morphology {without[-1]:.2f} s", file=sys.stderr)
 
     if not args.no_dask:
         from distributed import Client, LocalCluster
@@ -126,8 +146,15 @@ def main(argv=None) -> int:
     print(f"pipeline serial (1 core):    {ms:7.2f} s  {n_points / ms / 1e6:6.2f} M pts/s per worker")
     for k in ("read", "noise", "ground", "dsm", "dtm", "morphology", "write"):
         if k in stages:
-            print(f"    {k:10s} {statistics.median(stages[k]):7.2f} s")
+            plain = (f"   ({statistics.median(stages_without[k]):.2f} s without morphology)"
+                     if stages_without.get(k) else "")
+            print(f"    {k:10s} {statistics.median(stages[k]):7.2f} s{plain}")
     print(f"ratio serial / decode:       {ms / md:7.2f}   (target <= 6; PDAL ~11)")
+    if without:
+        mw = statistics.median(without)
+        added = statistics.median((a - b) / b for a, b in zip(ser, without))
+        print(f"pipeline serial without morphology: {mw:7.2f} s; morphology adds {100 * added:.1f} % "
+              f"(median of the per-run ratios; target <= 30 %)")
     if dsk:
         mk = statistics.median(dsk)
         print(f"pipeline dask ({args.workers} workers):   {mk:7.2f} s  {n_points / mk / 1e6:6.2f} M pts/s, "

@@ -118,7 +118,7 @@ def test_classification_is_seam_free(city):
     p = MorphologyParams(use_classes=False)
     args = (np.ones(len(hag)), pts["return_number"], pts["number_of_returns"])
     whole = classify_objects(chunk_of(pts["x"], pts["y"], pts["z"], *args, (500040.0, 5700000.0), 120.0), hag, p)
-    buf = p.neighbourhood(0.5)
+    buf = p.classify_radius()  # what the classes can depend on: no more
     tile = 60.0
     done = np.zeros(len(hag), bool)
     for ox in (500040.0, 500100.0):
@@ -132,6 +132,38 @@ def test_classification_is_seam_free(city):
             done[np.nonzero(sel)[0][mine]] = True
     assert done.all()
     assert (whole == 6).sum() > 10000
+
+
+def test_grid_kernels_match_scipy():
+    """The numba box sum, disc opening and bilinear sampling against scipy's."""
+    from scipy import ndimage
+
+    from workers.buildings import _CORE_SHARE, _box_sum, _opening_zone
+    from workers.raster import sample_bilinear
+
+    rng = np.random.default_rng(4)
+    for r in (1, 2, 4):
+        a = rng.integers(0, 6, (41, 57)).astype(float)
+        np.testing.assert_array_equal(_box_sum(a, r), ndimage.convolve(a, np.ones((2 * r + 1,) * 2), mode="constant"))
+    for rc in (0.5, 1.0, 2.5, 3.7):
+        n = int(rc)
+        yy, xx = np.mgrid[-n:n + 1, -n:n + 1]
+        disc = (xx * xx + yy * yy <= rc * rc + 1e-9)
+        n_cand = rng.integers(0, 4, (60, 70)) * (rng.random((60, 70)) < 0.4)
+        n_all = n_cand + rng.integers(0, 3, (60, 70))
+        dsum = lambda g: ndimage.convolve(g.astype(float), disc.astype(float), mode="constant")  # noqa: E731
+        core = (n_cand > 0) & (dsum(n_cand) >= _CORE_SHARE * dsum(n_all))
+        want = ndimage.binary_dilation(core, structure=disc) & (n_cand > 0)
+        np.testing.assert_array_equal(_opening_zone(n_cand, n_all, rc), want)
+    win = RasterWindow(tile=20.0, cell=0.5, buffer=2.0)
+    g = rng.normal(100.0, 5.0, win.shape)
+    g[7, 9] = np.nan
+    x, y = rng.uniform(-4, 24, 20000), rng.uniform(-4, 24, 20000)  # beyond the window too: edges held
+    ref = ndimage.map_coordinates(g, [(win.y1 - y) / win.cell - 0.5, (x - win.x0) / win.cell - 0.5], order=1,
+                                  mode="nearest")
+    got = sample_bilinear(win, g, x, y)
+    np.testing.assert_array_equal(np.isnan(got), np.isnan(ref))
+    np.testing.assert_allclose(got, ref, rtol=0, atol=1e-9, equal_nan=True)
 
 
 def test_object_rasters():

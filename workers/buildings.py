@@ -5,14 +5,20 @@ above the DTM a class: 6 (building) or 3/4/5 (vegetation, by height). With
 ``use_classes`` a point that already carries one of these ASPRS classes keeps it; all
 others are classified from local geometry:
 
-1. **Covariance features.** For every elevated point, its ``knn`` nearest elevated
-   neighbours within ``feature_radius`` m (3-D; a grid search in numba, ties broken by
-   position so that the neighbours do not depend on point order) give a covariance
-   matrix, its eigenvalues λ1 ≥ λ2 ≥ λ3 and normal (features only for points of
-   single-return pulses: the others are not planar). The point is *planar* when the change
-   of curvature (normal variation) λ3 / (λ1 + λ2 + λ3) is small and at least 90 % of its
-   neighbours lie within 0.1 m of the fitted plane. Planarity (λ2 − λ3)/λ1 and scattering
-   λ3/λ1 are computed too (:func:`point_features`).
+1. **Covariance features.** On a 1 m grid aligned on the tile, the single-return
+   elevated point nearest each cell's centre (ties broken by position) stands for the
+   cell's single-return points. Its ``knn`` nearest elevated neighbours within
+   ``feature_radius`` m (3-D; a grid search in numba, ties broken by position so that the
+   neighbours do not depend on point order) give a covariance matrix, its eigenvalues
+   λ1 ≥ λ2 ≥ λ3 and normal. The cell's single-return points are *planar* when the change
+   of curvature (normal variation) λ3 / (λ1 + λ2 + λ3) is small and at least 90 % of the
+   neighbours lie within 0.1 m of the fitted plane (points of multi-return pulses are
+   never planar). One query per square metre instead of one per point keeps the
+   stage cheap (about a tenth of the queries at 10–20 pts/m²) and gave the same building
+   mask on the IGN tiles (IoU 0.939 against 0.938 with every point queried). Cells where
+   the vote below cannot pass whatever their planarity (multi-return pulses dominate
+   every window they are in) are not queried at all. Planarity (λ2 − λ3)/λ1 and
+   scattering λ3/λ1 are available per point too (:func:`point_features`).
 2. **Neighbourhood vote.** On a 0.5 m grid aligned on the tile, a point is a building
    *candidate* when at least 30 % of the elevated points within ``vote_radius`` m
    (horizontally) are planar and less than 70 % of them belong to multi-return pulses
@@ -23,7 +29,7 @@ others are classified from local geometry:
    flat crown) are not buildings.
 
 Every step is local, so the class of a point depends only on the points within
-:meth:`MorphologyParams.neighbourhood` of it: chunks agree in their overlaps.
+:meth:`MorphologyParams.classify_radius` of it: chunks agree in their overlaps.
 
 :func:`object_rasters` turns the classes into the building-height and vegetation-height
 rasters :func:`workers.morphology.tile_morphology` takes, at the base cell.
@@ -34,7 +40,6 @@ import math
 
 import numba
 import numpy as np
-from scipy import ndimage
 
 from .chunk import (
     CLASS_BUILDING,
@@ -58,6 +63,7 @@ _KEEP = np.zeros(256, bool)
 _KEEP[[CLASS_GROUND, CLASS_NOISE, 9, 10, 11, 13, 14, 15, 16, 17, CLASS_HIGH_NOISE]] = True
 
 _GRID = 0.5  # m, target cell of the vote / opening grid (adjusted to divide the tile)
+_FEATURE_GRID = 1.0  # m, one feature query per cell (adjusted likewise)
 _PLANE_TOL = 0.1  # m: neighbours this close to the fitted plane are inliers
 _MIN_INLIERS = 0.9
 _MAX_CURVATURE = 0.02
@@ -122,23 +128,24 @@ def _before(x, y, z, a, b):
 
 
 @numba.njit(cache=True, nogil=True)
-def _knn_features(x, y, z, multi, query, cstart, ccount, cx, cy, gx0, gy0, ncx, ncy, cell, k, radius, tol, out):
+def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, ncy, cell, k, radius, tol, out):
     """Covariance features of the k nearest neighbours (within ``radius``) of every point.
 
     Points are sorted by grid cell (``cstart``/``ccount`` per cell, cell of each point in
     ``cx``, ``cy``; cell (cx, cy) spans x in [(gx0 + cx)·cell, (gx0 + cx + 1)·cell)) and
     by z within a cell; rings of cells are searched until the k-th
     distance is certain, each cell only in the z slab that can still hold a neighbour.
-    ``out`` columns: count, λ1, λ2, λ3, normal z, inlier share, multi-return share."""
+    Features are computed for the points whose ``dest`` is not negative and written to
+    row ``dest`` of ``out``; its columns: count, λ1, λ2, λ3, normal z, inlier share,
+    multi-return share."""
     n = x.shape[0]
     bd = np.empty(k)
     bj = np.empty(k, np.int64)
     r2max = radius * radius
     maxring = int(math.ceil(radius / cell))
     for i in range(n):
-        if not query[i]:
-            for t in range(7):
-                out[i, t] = np.nan
+        o = dest[i]
+        if o < 0:
             continue
         m = 0
         ring = 0
@@ -193,10 +200,10 @@ def _knn_features(x, y, z, multi, query, cstart, ccount, cx, cy, gx0, gy0, ncx, 
             if ring >= maxring or (m == k and bd[k - 1] <= done_r * done_r):
                 break
             ring += 1
-        out[i, 0] = m
+        out[o, 0] = m
         if m < 3:
             for t in range(1, 7):
-                out[i, t] = np.nan
+                out[o, t] = np.nan
             continue
         mx = 0.0
         my = 0.0
@@ -230,12 +237,39 @@ def _knn_features(x, y, z, multi, query, cstart, ccount, cx, cy, gx0, gy0, ncx, 
             d = (x[j] - mx) * nx + (y[j] - my) * ny + (z[j] - mz) * nz
             if abs(d) < tol:
                 inl += 1
-        out[i, 1] = e1
-        out[i, 2] = e2
-        out[i, 3] = e3
-        out[i, 4] = abs(nz)
-        out[i, 5] = inl / m
-        out[i, 6] = mu / m
+        out[o, 1] = e1
+        out[o, 2] = e2
+        out[o, 3] = e3
+        out[o, 4] = abs(nz)
+        out[o, 5] = inl / m
+        out[o, 6] = mu / m
+
+
+@numba.njit(cache=True, nogil=True)
+def _order_by_cell_then_z(key, z, ncell):
+    """Indices sorting points by ``key`` (counting sort), then by ``z`` within a key."""
+    n = key.shape[0]
+    count = np.zeros(ncell + 1, np.int64)
+    for i in range(n):
+        count[key[i] + 1] += 1
+    for c in range(ncell):
+        count[c + 1] += count[c]
+    start = count.copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[start[key[i]]] = i
+        start[key[i]] += 1
+    for c in range(ncell):  # insertion sort by z: cells hold a few dozen points
+        lo, hi = count[c], count[c + 1]
+        for a in range(lo + 1, hi):
+            v = order[a]
+            zv = z[v]
+            b = a - 1
+            while b >= lo and z[order[b]] > zv:
+                order[b + 1] = order[b]
+                b -= 1
+            order[b + 1] = v
+    return order
 
 
 def point_features(x, y, z, multi, k: int = 16, radius: float = 1.5, tol: float = _PLANE_TOL,
@@ -252,13 +286,22 @@ def point_features(x, y, z, multi, k: int = 16, radius: float = 1.5, tol: float 
     are chosen by (distance, position), so
     the result for a point does not depend on the order or on points beyond ``radius``.
     """
+    n = len(x)
+    out = np.full((n, 7), np.nan)
+    q = np.nonzero(np.ones(n, np.bool_) if query is None else np.asarray(query, np.bool_))[0]
+    out[q] = _features(x, y, z, multi, q, k, radius, tol)
+    return _feature_dict(out)
+
+
+def _features(x, y, z, multi, query_idx, k: int, radius: float, tol: float) -> np.ndarray:
+    """The raw features (columns of :func:`_knn_features`) of the points ``query_idx``."""
     x = np.asarray(x, np.float64)
     y = np.asarray(y, np.float64)
     z = np.asarray(z, np.float64)
     n = len(x)
-    out = np.full((n, 7), np.nan)
-    if n == 0:
-        return _feature_dict(out)
+    res = np.full((len(query_idx), 7), np.nan)
+    if n == 0 or len(query_idx) == 0:
+        return res
     cell = max(radius / 3.0, 0.25)
     gx = np.floor(x / cell).astype(np.int64)
     gy = np.floor(y / cell).astype(np.int64)
@@ -268,16 +311,14 @@ def point_features(x, y, z, multi, k: int = 16, radius: float = 1.5, tol: float 
     ncx, ncy = int(gx.max()) + 1, int(gy.max()) + 1
     # by cell, then by height (the kernel searches z slabs; ties are broken by position)
     key = gy * ncx + gx
-    order = np.lexsort((z, key))
-    key = key[order]
+    order = _order_by_cell_then_z(key, z, ncx * ncy)
     ccount = np.bincount(key, minlength=ncx * ncy).astype(np.int64)
     cstart = np.concatenate([[0], np.cumsum(ccount)[:-1]]).astype(np.int64)
-    res = np.empty((n, 7))
-    q = np.ones(n, np.bool_) if query is None else np.asarray(query, np.bool_)
-    _knn_features(x[order], y[order], z[order], np.asarray(multi, np.float64)[order], q[order], cstart, ccount,
+    dest = np.full(n, -1, np.int64)
+    dest[query_idx] = np.arange(len(query_idx))
+    _knn_features(x[order], y[order], z[order], np.asarray(multi, np.float64)[order], dest[order], cstart, ccount,
                   gx[order], gy[order], int(gx0), int(gy0), ncx, ncy, cell, int(k), float(radius), float(tol), res)
-    out[order] = res
-    return _feature_dict(out)
+    return res
 
 
 def _feature_dict(out: np.ndarray) -> dict:
@@ -300,17 +341,134 @@ def _feature_dict(out: np.ndarray) -> dict:
 
 # ----------------------------------------------------------------------------- classification
 def _box_sum(a: np.ndarray, r: int) -> np.ndarray:
-    """Sum of ``a`` over the (2r+1)² window around each cell (zeros outside)."""
+    """Sum of ``a`` over the (2r+1)² window around each cell (zeros outside); exact for counts."""
+    a = np.ascontiguousarray(a, dtype=np.float64)
     if r <= 0:
-        return a.astype(np.float64)
-    c = np.cumsum(np.cumsum(np.pad(a.astype(np.float64), ((r + 1, r), (r + 1, r))), axis=0), axis=1)
-    return c[2 * r + 1:, 2 * r + 1:] - c[:-2 * r - 1, 2 * r + 1:] - c[2 * r + 1:, :-2 * r - 1] + c[:-2 * r - 1, :-2 * r - 1]
+        return a.copy()
+    return _box_sum_nb(a, int(r))
 
 
-def _disc(r_cells: float) -> np.ndarray:
+@numba.njit(cache=True, nogil=True)
+def _box_sum_nb(a, r):
+    h, w = a.shape
+    s = np.zeros((h + 2 * r + 1, w + 2 * r + 1))  # summed-area table of a zero-padded by r
+    for i in range(h):
+        acc = 0.0
+        for j in range(w + r):
+            if j < w:
+                acc += a[i, j]
+            s[i + r + 1, j + r + 1] = s[i + r, j + r + 1] + acc
+        for j in range(w + r, w + 2 * r):
+            s[i + r + 1, j + 1] = s[i + r, j + 1] + acc
+    for i in range(h + r, h + 2 * r):
+        s[i + 1, :] = s[i, :]
+    out = np.empty((h, w))
+    d = 2 * r + 1
+    for i in range(h):
+        for j in range(w):
+            out[i, j] = s[i + d, j + d] - s[i, j + d] - s[i + d, j] + s[i, j]
+    return out
+
+
+def _disc_half_widths(r_cells: float) -> np.ndarray:
+    """Half-width (cells) of each row dy = −n…n of the disc of radius ``r_cells``."""
     n = int(math.floor(r_cells))
-    yy, xx = np.mgrid[-n:n + 1, -n:n + 1]
-    return (xx * xx + yy * yy) <= r_cells * r_cells + 1e-9
+    return np.array([int(math.floor(math.sqrt(max(0.0, r_cells * r_cells - dy * dy + 1e-9))))
+                     for dy in range(-n, n + 1)], np.int64)
+
+
+def _opening_zone(n_cand: np.ndarray, n_all: np.ndarray, r_cells: float) -> np.ndarray:
+    """Cells holding candidates within the disc of radius ``r_cells`` of a *core* cell.
+
+    A core cell holds candidates, and candidates make at least ``_CORE_SHARE`` of all
+    the points in the disc around it (zeros beyond the grid): a binary dilation of the
+    cores by the disc, evaluated only where there are candidates (False elsewhere)."""
+    return _opening_zone_nb(np.ascontiguousarray(n_cand, np.float64), np.ascontiguousarray(n_all, np.float64),
+                            _disc_half_widths(r_cells) if r_cells >= 1 else np.zeros(1, np.int64), _CORE_SHARE)
+
+
+@numba.njit(cache=True, nogil=True)
+def _opening_zone_nb(n_cand, n_all, half, share):
+    h, w = n_cand.shape
+    n = (half.shape[0] - 1) // 2
+    core = np.zeros((h, w), np.bool_)
+    for i in range(h):
+        for j in range(w):
+            if n_cand[i, j] <= 0:
+                continue
+            sc = 0.0
+            sa = 0.0
+            for t in range(2 * n + 1):
+                ii = i + t - n
+                if ii < 0 or ii >= h:
+                    continue
+                for jj in range(max(0, j - half[t]), min(w, j + half[t] + 1)):
+                    sc += n_cand[ii, jj]
+                    sa += n_all[ii, jj]
+            core[i, j] = sc >= share * sa
+    zone = np.zeros((h, w), np.bool_)
+    for i in range(h):
+        for j in range(w):
+            if n_cand[i, j] <= 0:
+                continue
+            hit = False
+            for t in range(2 * n + 1):
+                ii = i + t - n
+                if ii < 0 or ii >= h:
+                    continue
+                for jj in range(max(0, j - half[t]), min(w, j + half[t] + 1)):
+                    if core[ii, jj]:
+                        hit = True
+                        break
+                if hit:
+                    break
+            zone[i, j] = hit
+    return zone
+
+
+@numba.njit(cache=True, nogil=True)
+def _grid_flat(x, y, g, c0, r0, W, H):
+    """Flat index row·W + col of each point's cell (col = ⌊x/g⌋ − c0, row = ⌊y/g⌋ − r0; 0 outside the grid)
+    and whether it is inside."""
+    n = x.shape[0]
+    flat = np.zeros(n, np.int64)
+    inside = np.zeros(n, np.bool_)
+    for i in range(n):
+        c = math.floor(x[i] / g) - c0
+        r = math.floor(y[i] / g) - r0
+        if 0 <= c < W and 0 <= r < H:
+            flat[i] = r * W + c
+            inside[i] = True
+    return flat, inside
+
+
+def _cell_representatives(x, y, z, flat, eligible, g, c0, r0, W) -> np.ndarray:
+    """Mask of one ``eligible`` point per grid cell ``flat``: the nearest the cell's centre,
+    ties broken by position (so the choice does not depend on the order of the points)."""
+    return _representatives(x, y, z, np.asarray(flat, np.int64), np.asarray(eligible, np.bool_), float(g),
+                            int(c0), int(r0), int(W), int(flat.max()) + 1 if len(flat) else 0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _representatives(x, y, z, flat, eligible, g, c0, r0, W, ncell):
+    best = np.full(ncell, -1, np.int64)
+    bd = np.empty(ncell)
+    for i in range(x.shape[0]):
+        if not eligible[i]:
+            continue
+        f = flat[i]
+        dx = x[i] - (c0 + f % W + 0.5) * g
+        dy = y[i] - (r0 + f // W + 0.5) * g
+        d2 = dx * dx + dy * dy
+        j = best[f]
+        if j < 0 or d2 < bd[f] or (d2 == bd[f] and _before(x, y, z, i, j)):
+            best[f] = i
+            bd[f] = d2
+    rep = np.zeros(x.shape[0], np.bool_)
+    for f in range(ncell):
+        if best[f] >= 0:
+            rep[best[f]] = True
+    return rep
 
 
 def veg_class(hag: np.ndarray, params) -> np.ndarray:
@@ -354,11 +512,8 @@ def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params)
 
     E = np.nonzero(elev)[0]
     multi = (chunk.number_of_returns[E] > 1).astype(np.float64)
-    # features only for single-return points: a point of a multi-return pulse is not planar
-    f = point_features(x[E], y[E], z[E], multi, k=params.knn, radius=params.feature_radius, query=multi == 0)
-    planar = (multi == 0) & (f["inliers"] >= _MIN_INLIERS) & (f["curvature"] < _MAX_CURVATURE)
+    single = multi == 0
     tb = trusted[E]
-    planar = np.where(tb, cls[E] == CLASS_BUILDING, planar)
 
     # grid aligned on the tile (cell divides the tile), covering the buffered chunk
     tile = chunk.tile_bounds[2] - chunk.tile_bounds[0]
@@ -367,34 +522,53 @@ def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params)
     c0, r0 = math.floor(x0 / g), math.floor(y0 / g)
     W, H = math.floor(x1 / g) - c0 + 1, math.floor(y1 / g) - r0 + 1
     valid = ~_KEEP[cls] | (cls == CLASS_GROUND)  # every point but noise & co. counts in the densities
-    col = np.floor(x / g).astype(np.int64) - c0
-    row = np.floor(y / g).astype(np.int64) - r0
-    inside = (col >= 0) & (col < W) & (row >= 0) & (row < H)
-    flat = np.where(inside, row * W + col, 0)
-
+    flat, inside = _grid_flat(x, y, g, c0, r0, W, H)
     fE = flat[E]
+
     n_elev = np.bincount(fE, minlength=W * H).reshape(H, W).astype(np.float64)
-    n_planar = np.bincount(fE, weights=planar.astype(np.float64), minlength=W * H).reshape(H, W)
     n_multi = np.bincount(fE, weights=multi, minlength=W * H).reshape(H, W)
     n_all = np.bincount(flat[valid & inside], minlength=W * H).reshape(H, W).astype(np.float64)
-
-    # 2. vote over vote_radius (square window), 3. opening over opening_radius (disc)
     rv = max(1, int(round(params.vote_radius / g)))
     se = _box_sum(n_elev, rv)
     with np.errstate(divide="ignore", invalid="ignore"):
-        share_planar = np.where(se > 0, _box_sum(n_planar, rv) / se, 0.0)
         share_multi = np.where(se > 0, _box_sum(n_multi, rv) / se, 1.0)
+    # the vote can only pass in cells with elevated points where multi-return pulses are few
+    # enough: only the planarity of points within rv cells of such a cell can change anything
+    open_vote = (share_multi < _MAX_MULTI_SHARE) & (n_elev > 0)
+    matters = (_box_sum(open_vote, rv) > 0).ravel()[fE]
+
+    # 1. features of one single-return point per feature cell (the nearest the cell's
+    # centre), which stands for the cell's single-return points; all elevated points are
+    # neighbours. Cells none of whose single-return points matters are skipped.
+    gf = tile / max(1, round(tile / _FEATURE_GRID))
+    fc0, fr0 = math.floor(x0 / gf), math.floor(y0 / gf)
+    FW, FH = math.floor(x1 / gf) - fc0 + 1, math.floor(y1 / gf) - fr0 + 1
+    ffE = np.clip(np.floor(y[E] / gf).astype(np.int64) - fr0, 0, FH - 1) * FW + np.clip(
+        np.floor(x[E] / gf).astype(np.int64) - fc0, 0, FW - 1)
+    wanted = np.bincount(ffE[single & matters], minlength=FW * FH) > 0
+    rep = _cell_representatives(x[E], y[E], z[E], ffE, single & ~tb & wanted[ffE], gf, fc0, fr0, FW)
+    ri = np.nonzero(rep)[0]
+    f = _features(x[E], y[E], z[E], multi, ri, params.knn, params.feature_radius, _PLANE_TOL)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        curvature = f[:, 3] / (f[:, 1] + f[:, 2] + f[:, 3])
+    rep_planar = (f[:, 5] >= _MIN_INLIERS) & (curvature < _MAX_CURVATURE)  # NaN (< 3 neighbours): not planar
+    cell_planar = np.zeros(FW * FH, bool)
+    cell_planar[ffE[ri[rep_planar]]] = True
+    planar = single & cell_planar[ffE]
+    planar = np.where(tb, cls[E] == CLASS_BUILDING, planar)
+
+    # 2. vote over vote_radius (square window), 3. opening over opening_radius (disc)
+    n_planar = np.bincount(fE, weights=planar.astype(np.float64), minlength=W * H).reshape(H, W)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        share_planar = np.where(se > 0, _box_sum(n_planar, rv) / se, 0.0)
     cand_cell = (share_planar >= _MIN_PLANAR_SHARE) & (share_multi < _MAX_MULTI_SHARE)
     cand = cand_cell.ravel()[fE] | (tb & (cls[E] == CLASS_BUILDING))
     cand &= ~(tb & (cls[E] != CLASS_BUILDING))
     n_cand = np.bincount(fE, weights=cand.astype(np.float64), minlength=W * H).reshape(H, W)
-    disc = _disc(params.opening_radius / g)
-    sum_cand = ndimage.convolve(n_cand, disc.astype(np.float64), mode="constant")
-    sum_all = ndimage.convolve(n_all, disc.astype(np.float64), mode="constant")
-    with np.errstate(divide="ignore", invalid="ignore"):
-        core = (n_cand > 0) & (sum_cand >= _CORE_SHARE * sum_all)
-    zone = ndimage.binary_dilation(core, structure=disc)
-    bld = cand & zone.ravel()[fE]
+    if params.opening_radius > 0:
+        bld = cand & _opening_zone(n_cand, n_all, params.opening_radius / g).ravel()[fE]
+    else:  # no opening
+        bld = cand.copy()
     bld |= tb & (cls[E] == CLASS_BUILDING)
 
     new = np.where(bld, CLASS_BUILDING, veg_class(hag[E], params)).astype(np.uint8)
@@ -433,45 +607,93 @@ def object_rasters(win, x: np.ndarray, y: np.ndarray, height_above_ground: np.nd
     h, w = win.shape
     cls = np.asarray(classification)
     hag = np.asarray(height_above_ground, np.float64)
-    row, col, inside = win.cell_index(x, y)
-    flat = np.where(inside, row * w + col, 0)
-    valid = inside & ~np.isin(cls, (CLASS_NOISE, CLASS_HIGH_NOISE))
-    count = np.bincount(flat[valid], minlength=h * w)
-    first = valid if return_number is None else valid & (np.asarray(return_number) <= 1)
-    n_first = np.bincount(flat[first], minlength=h * w)
-    elev = valid & np.isfinite(hag) & (hag >= params.height_threshold)
-    isb = elev & (cls == CLASS_BUILDING)
-    isv = elev & np.isin(cls, VEG_CLASSES)
-    nb = np.bincount(flat[isb & first], minlength=h * w)
-    nv = np.bincount(flat[isv & first], minlength=h * w)
-    bmax = np.full(h * w, -np.inf)
-    np.maximum.at(bmax, flat[isb], hag[isb])
-    vmax = np.full(h * w, -np.inf)
-    np.maximum.at(vmax, flat[isv], hag[isv])
-    building = (nb > 0) & (2 * nb >= n_first) & np.isfinite(bmax)
-    veg = ~building & (nv > 0) & (2 * nv >= n_first)
-    bh = np.where(building, bmax, np.where(count > 0, 0.0, np.nan)).reshape(h, w)
-    vh = np.where(veg, vmax, np.where(count > 0, 0.0, np.nan)).reshape(h, w)
+    flat = win.flat_index(x, y)
+    rn = np.zeros(len(flat), np.uint8) if return_number is None else np.asarray(return_number, np.uint8)
+    bh, vh = _object_cells(flat, np.asarray(cls, np.uint8), hag, rn, float(params.height_threshold), h * w)
+    bh = bh.reshape(h, w)
+    vh = vh.reshape(h, w)
     return _fill_majority(bh, fill_passes), _fill_majority(vh, fill_passes)
+
+
+@numba.njit(cache=True, nogil=True)
+def _object_cells(flat, cls, hag, rn, threshold, ncell):
+    """Building and vegetation heights per cell (see :func:`object_rasters`; flat < 0: outside)."""
+    count = np.zeros(ncell, np.int64)
+    n_first = np.zeros(ncell, np.int64)
+    nb = np.zeros(ncell, np.int64)
+    nv = np.zeros(ncell, np.int64)
+    bmax = np.full(ncell, -np.inf)
+    vmax = np.full(ncell, -np.inf)
+    for i in range(flat.shape[0]):
+        f = flat[i]
+        c = cls[i]
+        if f < 0 or c == CLASS_NOISE or c == CLASS_HIGH_NOISE:
+            continue
+        count[f] += 1
+        first = rn[i] <= 1
+        if first:
+            n_first[f] += 1
+        if not hag[i] >= threshold:  # NaN: not elevated
+            continue
+        if c == CLASS_BUILDING:
+            if first:
+                nb[f] += 1
+            bmax[f] = max(bmax[f], hag[i])
+        elif c == CLASS_LOW_VEG or c == CLASS_MED_VEG or c == CLASS_HIGH_VEG:
+            if first:
+                nv[f] += 1
+            vmax[f] = max(vmax[f], hag[i])
+    bh = np.empty(ncell)
+    vh = np.empty(ncell)
+    for f in range(ncell):
+        empty = np.nan if count[f] == 0 else 0.0
+        building = nb[f] > 0 and 2 * nb[f] >= n_first[f] and bmax[f] > -np.inf
+        bh[f] = bmax[f] if building else empty
+        vh[f] = vmax[f] if (not building and nv[f] > 0 and 2 * nv[f] >= n_first[f]) else empty
+    return bh, vh
 
 
 def _fill_majority(a: np.ndarray, passes: int) -> np.ndarray:
     """Fill NaN cells that touch valid ones: 0 if most valid neighbours are 0, else the mean
     of the positive ones. ``passes`` rounds, each from the previous one's result."""
-    out = a.copy()
-    k = np.ones((3, 3))
-    k[1, 1] = 0
+    return _fill_majority_nb(np.array(a, dtype=np.float64), int(passes))
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_majority_nb(out, passes):
+    h, w = out.shape
     for _ in range(passes):
-        nan = np.isnan(out)
-        if not nan.any():
+        prev = out.copy()
+        changed = False
+        for i in range(h):
+            for j in range(w):
+                if not np.isnan(prev[i, j]):
+                    continue
+                n_pos = 0
+                n_zero = 0
+                s_pos = 0.0
+                for di in range(-1, 2):
+                    ii = i + di
+                    if ii < 0 or ii >= h:
+                        continue
+                    for dj in range(-1, 2):
+                        jj = j + dj
+                        if (di == 0 and dj == 0) or jj < 0 or jj >= w:
+                            continue
+                        v = prev[ii, jj]
+                        if np.isnan(v):
+                            continue
+                        if v > 0:
+                            n_pos += 1
+                            s_pos += v
+                        else:
+                            n_zero += 1
+                if n_pos > n_zero:
+                    out[i, j] = s_pos / n_pos
+                    changed = True
+                elif n_zero > 0:
+                    out[i, j] = 0.0
+                    changed = True
+        if not changed:
             break
-        pos = np.nan_to_num(out) > 0
-        zero = ~nan & ~pos
-        n_pos = ndimage.convolve(pos.astype(np.float64), k, mode="constant")
-        n_zero = ndimage.convolve(zero.astype(np.float64), k, mode="constant")
-        s_pos = ndimage.convolve(np.where(pos, out, 0.0), k, mode="constant")
-        fill_pos = nan & (n_pos > n_zero)
-        fill_zero = nan & (n_zero >= n_pos) & (n_zero > 0)
-        out[fill_pos] = s_pos[fill_pos] / n_pos[fill_pos]
-        out[fill_zero] = 0.0
     return out

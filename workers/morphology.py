@@ -186,18 +186,26 @@ class MorphologyParams(BaseModel):
             raise ValueError("directions has duplicates")
         return vals
 
+    def classify_radius(self) -> float:
+        """How far (m) the class of a point depends on other points (:func:`workers.buildings.classify_objects`).
+
+        ``feature_radius`` m for covariance features, taken at one point per 1 m cell
+        (up to √2 m away), then ``vote_radius`` m for the vote and twice
+        ``opening_radius`` for the opening, each on a 0.5 m grid (0.5 m of
+        discretisation each).
+        """
+        return self.feature_radius + math.sqrt(2.0) + self.vote_radius + 2 * self.opening_radius + 1.0
+
     def neighbourhood(self, cell: float = 1.0) -> float:
         """Buffer (m) the stage needs around a tile, for a base raster cell of ``cell`` m.
 
-        Point classification looks ``feature_radius`` m for covariance features, then
-        ``vote_radius`` m for the vote and twice ``opening_radius`` for the opening (plus
-        a 0.5 m grid cell of discretisation at each step); a wall edge's normal depends on
-        the fits of the edges within ``wall_fit_radius`` cells, each of which looks as far
-        again, and corners and roof slopes look 3 cells more (:func:`buffer_cells_needed`).
+        The layers of a tile look :func:`buffer_cells_needed` base cells beyond it (a wall
+        edge's normal depends on the fits of the edges within ``wall_fit_radius`` cells,
+        each of which looks as far again, and corners and roof slopes look 3 cells more),
+        and the classes of the points there look :meth:`classify_radius` m further.
         Pass the job's base cell: the default (1 m) is the job default.
         """
-        classify = self.feature_radius + self.vote_radius + 2 * self.opening_radius + 1.5
-        return max(classify, buffer_cells_needed(self) * cell)
+        return buffer_cells_needed(self) * cell + self.classify_radius()
 
     def check_grid(self, tile: float, cell: float) -> None:
         """Raise :class:`OptionError` (``morphology.cell``) unless tile = k·morph cell = k·j·cell."""

@@ -88,19 +88,44 @@ def morphology_arrays(layout: MosaicLayout, params):
 
 
 def morphology_layers(chunk: PointChunk, layers: dict[str, np.ndarray], ctx) -> dict[str, np.ndarray]:
-    """The morphology stage for one processed chunk (see the module docstring)."""
+    """The morphology stage for one processed chunk (see the module docstring).
+
+    The stage needs less buffer than the ground filter gives the chunk: it works on the
+    points within :meth:`~workers.morphology.MorphologyParams.neighbourhood` of the tile
+    only, on a raster window of :func:`~workers.morphology.buffer_cells_needed` cells
+    around it. The classes of points further out are left as they are (they belong to
+    other tiles), and the buffered base-grid rasters are NaN / 255 there.
+    """
     from .buildings import classify_objects, object_rasters
-    from .morphology import tile_morphology
+    from .morphology import buffer_cells_needed, tile_morphology
 
     p = ctx.morphology_params
     win = ctx.window
-    dtm = layers["dtm"]
-    hag = z_above(win, dtm, chunk)
-    cls = classify_objects(chunk, hag, p)
-    chunk.classification[:] = cls  # written back: the chunk now carries object classes
-    bh, vh = object_rasters(win, chunk.x, chunk.y, hag, cls, p, chunk.return_number)
-    morph = tile_morphology(bh, vh, win.cell, p, win.b)
+    bm = min(win.b, buffer_cells_needed(p))
+    sub_win = raster.RasterWindow(win.tile, win.cell, bm * win.cell)
+    reach = bm * win.cell + p.classify_radius()
+    x0, y0, x1, y1 = chunk.local_tile_bounds
+    near = (chunk.x >= x0 - reach) & (chunk.x < x1 + reach) & (chunk.y >= y0 - reach) & (chunk.y < y1 + reach)
+    idx = np.nonzero(near)[0]
+    tb = chunk.tile_bounds
+    sub = PointChunk(chunk.x[idx], chunk.y[idx], chunk.z[idx], chunk.classification[idx], chunk.return_number[idx],
+                     chunk.number_of_returns[idx], chunk.origin,
+                     (max(chunk.bounds[0], tb[0] - reach), max(chunk.bounds[1], tb[1] - reach),
+                      min(chunk.bounds[2], tb[2] + reach), min(chunk.bounds[3], tb[3] + reach)),
+                     chunk.tile_bounds, chunk.crs_wkt)  # the stage needs no extra dimension
+    hag = z_above(win, layers["dtm"], sub)
+    cls = classify_objects(sub, hag, p)
+    chunk.classification[idx] = cls  # written back: the chunk now carries object classes
+    bh_s, vh_s = object_rasters(sub_win, sub.x, sub.y, hag, cls, p, sub.return_number)
+    morph = tile_morphology(bh_s, vh_s, win.cell, p, bm)
     out = {f"morph:{k}": v.astype(np.float32) for k, v in morph.items() if k in MORPH_LAYERS}
+    # back on the chunk's buffered window, like the other base-grid layers (NaN beyond the stage's reach)
+    o = win.b - bm
+    m = sub_win.shape[0]
+    bh = np.full(win.shape, np.nan)
+    vh = np.full(win.shape, np.nan)
+    bh[o:o + m, o:o + m] = bh_s
+    vh[o:o + m, o:o + m] = vh_s
     out["building_height"] = bh
     out["building_mask"] = np.where(np.isnan(bh), 255, bh > 0).astype(np.uint8)
     out["vegetation_mask"] = np.where(np.isnan(vh), 255, vh > 0).astype(np.uint8)

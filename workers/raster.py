@@ -8,8 +8,10 @@ x in [x0 + c·cell, x0 + (c+1)·cell) and y in (y1 − (r+1)·cell, y1 − r·ce
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 from scipy import ndimage
 
@@ -55,12 +57,28 @@ class RasterWindow:
         inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
         return row, col, inside
 
+    def flat_index(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Flat index row·width + col of the cell of each local point (as :meth:`cell_index`), −1 outside."""
+        h, w = self.shape
+        return _flat_index(np.asarray(x, np.float64), np.asarray(y, np.float64), float(self.x0), float(self.y1),
+                           float(self.cell), h, w)
+
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
         """Local x of column centres and y of row centres."""
         h, w = self.shape
         xs = self.x0 + (np.arange(w) + 0.5) * self.cell
         ys = self.y1 - (np.arange(h) + 0.5) * self.cell
         return xs, ys
+
+
+@numba.njit(cache=True, nogil=True)
+def _flat_index(x, y, x0, y1, cell, h, w):
+    out = np.empty(x.shape[0], np.int64)
+    for i in range(x.shape[0]):
+        c = math.floor((x[i] - x0) / cell)
+        r = math.floor((y1 - y[i]) / cell)
+        out[i] = r * w + c if (0 <= r < h and 0 <= c < w) else -1
+    return out
 
 
 def highest(win: RasterWindow, x, y, z) -> np.ndarray:
@@ -344,7 +362,37 @@ def chm(dsm_grid: np.ndarray, dtm_grid: np.ndarray) -> np.ndarray:
 
 
 def sample_bilinear(win: RasterWindow, grid: np.ndarray, x, y) -> np.ndarray:
-    """Bilinear interpolation of a raster (values at cell centres) at local points."""
-    xs = (x - win.x0) / win.cell - 0.5
-    ys = (win.y1 - y) / win.cell - 0.5
-    return ndimage.map_coordinates(grid, [ys, xs], order=1, mode="nearest")
+    """Bilinear interpolation of a raster (values at cell centres) at local points.
+
+    Beyond the outer cell centres the edge values are held (like
+    ``scipy.ndimage.map_coordinates(..., order=1, mode="nearest")``); a NaN among the
+    four cells around a point gives NaN."""
+    g = np.ascontiguousarray(grid, dtype=np.float64)
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    if g.ndim != 2 or g.size == 0:
+        raise ValueError(f"sample_bilinear needs a non-empty 2-D raster, not shape {g.shape}")
+    return _bilinear(g, x, y, float(win.x0), float(win.y1), float(win.cell))
+
+
+@numba.njit(cache=True, nogil=True)
+def _bilinear(g, x, y, x0, y1, cell):
+    h, w = g.shape
+    out = np.empty(x.shape[0])
+    for i in range(x.shape[0]):
+        cx = (x[i] - x0) / cell - 0.5
+        cy = (y1 - y[i]) / cell - 0.5
+        if not (math.isfinite(cx) and math.isfinite(cy)):
+            out[i] = np.nan
+            continue
+        c0 = math.floor(cx)
+        r0 = math.floor(cy)
+        fx = cx - c0
+        fy = cy - r0
+        ca = min(max(c0, 0), w - 1)
+        cb = min(max(c0 + 1, 0), w - 1)
+        ra = min(max(r0, 0), h - 1)
+        rb = min(max(r0 + 1, 0), h - 1)
+        out[i] = ((1.0 - fy) * ((1.0 - fx) * g[ra, ca] + fx * g[ra, cb])
+                  + fy * ((1.0 - fx) * g[rb, ca] + fx * g[rb, cb]))
+    return out

@@ -11,12 +11,18 @@ carries GeoZarr-style ``proj:`` and ``spatial:`` attributes.
 """
 from __future__ import annotations
 
+import asyncio
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import zarr
+
+try:  # zarr's own event loop, to batch the writes of a tile (zarr ≥ 3.1.4 has Array.async_array)
+    from zarr.core.sync import sync as _zarr_sync
+except ImportError:  # pragma: no cover
+    _zarr_sync = None
 
 from catalog.grid import MosaicLayout
 
@@ -162,6 +168,7 @@ class MosaicWriter:
         self.path = str(path)
         self.layout = layout
         self._group = None
+        self._arrays: dict = {}  # opened once: each open reads the array's metadata
 
     @property
     def group(self):
@@ -172,15 +179,29 @@ class MosaicWriter:
     def write_tile(self, ti: int, tj: int, layers: dict[str, np.ndarray]) -> None:
         """Write one tile's cells of each layer. Arrays with extra leading dims (e.g. direction)
         are written whole along those dims; spatial dims are the last two."""
+        writes = []
         for name, data in layers.items():
-            arr = self.group[name]
+            arr = self._arrays.get(name)
+            if arr is None:
+                arr = self._arrays[name] = self.group[name]
             ny_tile, nx_tile = arr.chunks[-2], arr.chunks[-1]
             if data.shape[-2:] != (ny_tile, nx_tile):
                 raise ValueError(f"layer {name}: tile of shape {data.shape[-2:]}, expected {(ny_tile, nx_tile)}")
             col0 = (ti - self.layout.ti0) * nx_tile
             row0 = (self.layout.tj1 - tj) * ny_tile
             index = (slice(None),) * (data.ndim - 2) + (slice(row0, row0 + ny_tile), slice(col0, col0 + nx_tile))
-            arr[index] = data.astype(arr.dtype, copy=False)
+            writes.append((arr, index, np.ascontiguousarray(data.astype(arr.dtype, copy=False))))
+        # one batch on zarr's event loop: the chunks are encoded and stored concurrently
+        # (each layer is its own Zarr chunk, so the writes are independent)
+        if _zarr_sync is not None and all(hasattr(a, "async_array") for a, _, _ in writes):
+            _zarr_sync(_write_all(writes))
+        else:  # pragma: no cover - older zarr: one after the other
+            for arr, index, data in writes:
+                arr[index] = data
+
+
+async def _write_all(writes) -> None:
+    await asyncio.gather(*(arr.async_array.setitem(index, data) for arr, index, data in writes))
 
 
 def read_attrs(path: str) -> dict:
