@@ -209,3 +209,25 @@ def test_octagon_morphology_matches_scipy_footprints():
     obj = progressive_openings(s, range(1, 8), [0.15 * k for k in range(1, 8)])
     assert obj[20:29, 30:39].all()
     assert obj.sum() == 81
+
+
+def test_smrf_acceptance_is_pingels_elevation_threshold():
+    """SMRF's last step is Pingel's rule |z − DEM| ≤ et + es·slope(DEM) (defaults 0.5 m, 1.25):
+    on flat ground, points 0.3 m above it (grass, kerbs, the foot of a wall) are ground and
+    points 0.7 m above it are not. This pins the published behaviour: it is why SMRF with
+    its defaults accepts the vendor's 0–0.5 m low vegetation on the IGN urban tiles."""
+    from workers.ground.smrf import smrf
+
+    g = np.arange(0.25, 60.0, 0.5)
+    gx, gy = (a.ravel() for a in np.meshgrid(g, g))
+    gz = 0.01 * np.sin(gx) * np.cos(gy)  # flat, a few mm of relief
+    sel = (gx > 20) & (gx < 40) & (gy > 20) & (gy < 40)
+    vx, vy = gx[sel] + 0.1, gy[sel] + 0.1
+    x = np.concatenate([gx, vx, vx + 0.2])
+    y = np.concatenate([gy, vy, vy])
+    z = np.concatenate([gz, np.full(len(vx), 0.3), np.full(len(vx), 0.7)])
+    ground = smrf(x, y, z, resolve("smrf"))
+    n, m = len(gx), len(vx)
+    assert ground[:n].all()
+    assert ground[n:n + m].all()
+    assert not ground[n + m:].any()
