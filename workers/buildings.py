@@ -548,7 +548,14 @@ def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params)
     wanted = np.bincount(ffE[single & matters], minlength=FW * FH) > 0
     rep = _cell_representatives(x[E], y[E], z[E], ffE, single & ~tb & wanted[ffE], gf, fc0, fr0, FW)
     ri = np.nonzero(rep)[0]
-    f = _features(x[E], y[E], z[E], multi, ri, params.knn, params.feature_radius, _PLANE_TOL)
+    # neighbours can only come from the feature cells within feature_radius of a queried one
+    reach = int(math.ceil(params.feature_radius / gf)) + 1
+    queried = np.zeros(FW * FH, np.float64)
+    queried[ffE[ri]] = 1.0
+    nb = np.nonzero((_box_sum(queried.reshape(FH, FW), reach) > 0).ravel()[ffE])[0]
+    pos = np.full(len(E), -1, np.int64)
+    pos[nb] = np.arange(len(nb))
+    f = _features(x[E[nb]], y[E[nb]], z[E[nb]], multi[nb], pos[ri], params.knn, params.feature_radius, _PLANE_TOL)
     with np.errstate(invalid="ignore", divide="ignore"):
         curvature = f[:, 3] / (f[:, 1] + f[:, 2] + f[:, 3])
     rep_planar = (f[:, 5] >= _MIN_INLIERS) & (curvature < _MAX_CURVATURE)  # NaN (< 3 neighbours): not planar
