@@ -131,3 +131,153 @@ def test_low_outliers_do_not_move_the_dtm(method):
     assert not g1[n:].any(), "a low outlier was classified as ground"
     diff = np.abs(d1 - d0)
     assert np.nanmax(diff) <= 0.05
+
+
+def _brute_knn_d(x, y, z, k, bound):
+    """Exact k-NN distances as the noise stage defines them, by brute force in numpy:
+    squared distances dx² + dy² (+ dz²) in local coordinates x − x.min(), y − y.min(),
+    the point itself excluded (duplicates are not), inf beyond ``bound``."""
+    px, py = x - x.min(), y - y.min()
+    out = np.empty((len(x), k))
+    for s in range(0, len(x), 500):
+        e = min(s + 500, len(x))
+        dx = px[None, :] - px[s:e, None]
+        dy = py[None, :] - py[s:e, None]
+        dz = z[None, :] - z[s:e, None]
+        d2 = dx * dx + dy * dy
+        d2 += dz * dz
+        d2[np.arange(e - s), np.arange(s, e)] = np.inf
+        d2 = np.sort(d2, axis=1)[:, :k]
+        out[s:e] = np.where(d2 <= bound * bound, np.sqrt(d2), np.inf)
+    return out
+
+
+def _awkward_cloud(n=2500, seed=5):
+    """Ground, a wall, a tree-like column, duplicated points and high outliers."""
+    rng = np.random.default_rng(seed)
+    x, y = rng.uniform(0, 40, n), rng.uniform(0, 40, n)
+    z = 0.02 * x + rng.normal(0, 0.05, n)
+    x[:300] = 20.0 + rng.normal(0, 0.02, 300)
+    z[:300] = rng.uniform(0, 12, 300)
+    x[300:400], y[300:400] = 8.0 + rng.normal(0, 1.0, 100), 30.0 + rng.normal(0, 1.0, 100)
+    z[300:400] = rng.uniform(2, 10, 100)
+    x[400:450], y[400:450], z[400:450] = x[450:500], y[450:500], z[450:500]
+    z[500:520] += rng.uniform(15, 40, 20)
+    return x, y, z
+
+
+@pytest.mark.parametrize("k", [1, 3, 8, 12])
+def test_knn_and_sor_statistics_are_exact(k):
+    """knn and the fused SOR statistics (k <= 8: the register kernel; above: the generic
+    one) equal a brute-force search bit for bit, and the mean is numpy's own."""
+    from workers.noise import _knn_mean
+
+    x, y, z = _awkward_cloud()
+    ref = _brute_knn_d(x, y, z, k, 6.0)
+    d, i = knn(x, y, z, k, 6.0)
+    assert np.array_equal(d, ref)
+    ok = i >= 0
+    assert np.array_equal(ok, np.isfinite(d))
+    j = np.nonzero(ok)
+    dd = np.sqrt((x[i[j]] - x[j[0]]) ** 2 + (y[i[j]] - y[j[0]]) ** 2 + (z[i[j]] - z[j[0]]) ** 2)
+    assert np.allclose(dd, d[j]) and not (i[j] == j[0]).any()
+    for nmean in sorted({1, min(k, 8), k}):
+        m, dj = _knn_mean(x, y, z, k, 6.0, nmean, 4.0, k - 1)
+        assert np.array_equal(m, np.minimum(ref[:, :nmean], 4.0).mean(axis=1))
+        assert np.array_equal(dj, ref[:, k - 1])
+
+
+def _outside_reference(x, y, z, cell, radius, dz, rank, passes):
+    """The low/high test exactly as specified, every window cell counted for every point."""
+    import math
+
+    n = len(x)
+    h = max(1, math.ceil(radius / cell - 1e-9))
+    gx = np.floor(x / cell).astype(np.int64)
+    gy = np.floor(y / cell).astype(np.int64)
+    gx -= gx.min()
+    gy -= gy.min()
+    ncx, ncy = int(gx.max()) + 1, int(gy.max()) + 1
+    cid = gy * ncx + gx
+    flagged = np.zeros(n, bool)
+    for _ in range(passes):
+        keep = np.nonzero(~flagged)[0]
+        zk, ck = z[keep], cid[keep]
+        o = np.lexsort((zk, ck))
+        cs, zs = ck[o], zk[o]
+        first = np.r_[True, cs[1:] != cs[:-1]]
+        second = np.r_[False, ~first[1:] & first[:-1]]
+        m1 = np.full(ncx * ncy, np.inf)
+        m2 = np.full(ncx * ncy, np.inf)
+        m1[cs[first]] = zs[first]
+        m2[cs[second]] = zs[second]
+        below = np.zeros(len(keep), np.int64)
+        seen = np.zeros(len(keep), np.int64)
+        for dj in range(-h, h + 1):
+            for di in range(-h, h + 1):
+                ii, jj = gx[keep] + di, gy[keep] + dj
+                inside = (ii >= 0) & (ii < ncx) & (jj >= 0) & (jj < ncy)
+                c = np.where(inside, jj * ncx + ii, 0)
+                v = np.where(m1[c] == zk, m2[c], m1[c]) if di == 0 and dj == 0 else m1[c]
+                v = np.where(inside, v, np.inf)
+                seen += v < np.inf
+                below += v < zk + dz
+        new = (seen >= rank - 1) & (below < rank - 1)
+        if not new.any():
+            break
+        flagged[keep[new]] = True
+    return flagged
+
+
+@pytest.mark.parametrize("rank", [2, 3])
+def test_low_high_equal_the_plain_definition(rank):
+    """The per-cell, incremental low/high kernel flags exactly what counting every window
+    cell for every point, pass after pass, flags (clusters at several depths, birds)."""
+    from workers.noise import _outside
+
+    rng = np.random.default_rng(3)
+    n = 30000
+    x, y = rng.uniform(0, 120, n), rng.uniform(0, 120, n)
+    z = 0.03 * x + np.sin(y / 9.0) + rng.normal(0, 0.05, n)
+    z[:60] -= rng.uniform(4, 40, 60)  # single low outliers
+    for t in range(10):  # small clusters, each deeper than the last: peeled one pass at a time
+        sl = slice(100 + 12 * t, 112 + 12 * t)
+        x[sl] = x[100 + 12 * t] + rng.uniform(0, 1.8, 12)
+        y[sl] = y[100 + 12 * t] + rng.uniform(0, 1.8, 12)
+        z[sl] -= 5.0 + 4.0 * (np.arange(12) % 3)
+    z[300:360] += rng.uniform(20, 80, 60)  # birds
+    z[360:372] = z[360] + 30.0  # a flock in one place
+    x[360:372], y[360:372] = x[360] + rng.uniform(0, 2, 12), y[360] + rng.uniform(0, 2, 12)
+    for passes in (1, 3):
+        low = _outside(x, y, z, 1.0, 3.0, 3.0, rank, passes)
+        assert np.array_equal(low, _outside_reference(x, y, z, 1.0, 3.0, 3.0, rank, passes))
+        assert low[:60].sum() >= 50
+        high = _outside(x, y, -z, 1.0, 3.0, 15.0, rank, passes)
+        assert np.array_equal(high, _outside_reference(x, y, -z, 1.0, 3.0, 15.0, rank, passes))
+        assert high[300:360].sum() >= 50
+
+
+@pytest.mark.parametrize("min_neighbours", [3, 12])
+def test_isolated_and_sor_follow_the_knn_distances(min_neighbours):
+    """With the isolated test on (k = max(sor_k, isolated_min_neighbours)), both verdicts
+    equal those computed from the public knn's (n, k) distances."""
+    from workers.noise import _local_stats
+
+    _, pts = _scene(size=120.0, density=3.0, seed=6)
+    x, y, z = pts["x"] - ORIGIN[0], pts["y"] - ORIGIN[1], pts["z"]
+    # sparse patch: points with few neighbours within the radius
+    keep = ~((x > 30) & (x < 60) & (y > 30) & (y < 60)) | (np.arange(len(x)) % 40 == 0)
+    x, y, z = x[keep], y[keep], z[keep]
+    p = NoiseParams(isolated=True, isolated_min_neighbours=min_neighbours, isolated_radius=4.0)
+    k = max(p.sor_k, p.isolated_min_neighbours)
+    dist, _ = knn(x, y, z, k, max(p.sor_max_distance, p.isolated_radius))
+    d = np.minimum(dist[:, : p.sor_k], p.sor_max_distance).mean(axis=1)
+    mu, sd = _local_stats(x, y, d, p)
+    sor = (d > mu + p.sor_multiplier * sd) & (d > p.sor_min_ratio * mu)
+    j = p.isolated_min_neighbours - 1
+    far = dist[:, j] > p.isolated_radius
+    far_frac, _ = _local_stats(x, y, far.astype(np.float64), p)
+    iso = far & (far_frac < 0.5) & (dist[:, j] > p.isolated_ratio * mu)
+    rep = noise_report(x, y, z, p)
+    assert np.array_equal(rep["sor"], sor) and np.array_equal(rep["isolated"], iso)
+    assert sor.any()
