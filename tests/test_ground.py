@@ -231,3 +231,19 @@ def test_smrf_acceptance_is_pingels_elevation_threshold():
     assert ground[:n].all()
     assert ground[n:n + m].all()
     assert not ground[n + m:].any()
+
+
+@pytest.mark.parametrize("preset", [None, "steep"])
+def test_ptin_retests_only_changed_facets_without_changing_the_result(urban, monkeypatch, preset):
+    """PTIN re-tests, after each batch insertion, only the candidates whose facet changed
+    (or that lie outside the TIN); re-testing every candidate in every iteration (every
+    triangle taken as new) must classify exactly the same points."""
+    import importlib
+
+    mod = importlib.import_module("workers.ground.ptin")
+    params = resolve("ptin", preset)
+    fast, _ = _classify(urban, "ptin", params)
+    monkeypatch.setattr(mod, "_new_triangles", lambda tri, nv0: np.ascontiguousarray(tri))
+    full, _ = _classify(urban, "ptin", params)
+    assert fast.sum() > 0.5 * urban["ground"].sum()
+    assert np.array_equal(fast, full), np.count_nonzero(fast != full)

@@ -23,6 +23,15 @@ tested against their nearest ground vertex instead. Seam-free in practice with a
 :meth:`PtinParams.neighbourhood`: a triangle depends only on points inside its
 circumcircle, and facets near the chunk's edge (the convex hull) lie in the buffer.
 Defaults follow TerraScan's (max building size 60 m, iteration angle 6°, distance 1.4 m).
+
+Cost: the TIN is built once, by batch insertions. After each batch only the candidates
+whose facet changed (those in the new triangles, found through a bucket grid of just those
+triangles) and those outside the TIN are tested again; the others keep their verdict,
+which is what a full re-test would give (up to which of two facets a point lying exactly on
+their common edge is tested against). The nearest ground point (for candidates
+outside the TIN) comes from a bucket grid (ties: the lowest point id). All per-point work is
+in numba; what remains is startinpy's insertion and its triangle list, fetched once per
+iteration.
 """
 from __future__ import annotations
 
@@ -65,7 +74,71 @@ PRESETS = {
 }
 
 
-# -- vectorised point location in a triangulation ------------------------------------------
+# -- triangles and point location (numba) ------------------------------------------------
+#
+# The TIN lives in startinpy; here we keep a copy of its vertex coordinates (vertex ids are
+# given in insertion order; exact xy duplicates are filtered out before insertion so that
+# the ids stay predictable) and, per candidate, the facet holding it and that facet's
+# verdict. After a batch insertion the new triangles are exactly those with a new vertex,
+# and they cover exactly the destroyed ones. So a candidate strictly inside a new triangle
+# has lost its facet, one in no new triangle keeps it (and its verdict), and one on the
+# edge of a new triangle has lost it iff its facet's centroid lies in a new triangle. Only
+# the candidates whose facet changed, and those outside the TIN, are tested again.
+
+@numba.njit(cache=True, nogil=True)
+def _new_triangles(tri, nv0):
+    """The rows of ``tri`` with a vertex id above ``nv0`` (the triangles made since)."""
+    nt = tri.shape[0]
+    pick = np.empty(nt, np.int64)
+    m = 0
+    for t in range(nt):
+        if tri[t, 0] > nv0 or tri[t, 1] > nv0 or tri[t, 2] > nv0:
+            pick[m] = t
+            m += 1
+    out = np.empty((m, 3), np.int64)
+    for k in range(m):
+        t = pick[k]
+        out[k, 0] = tri[t, 0]
+        out[k, 1] = tri[t, 1]
+        out[k, 2] = tri[t, 2]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _triangle_grid(tri, px, py, max_edge2, limit):
+    """(x0, y0, cell, nx, ny) of a bucket grid for the triangles: cells about the mean
+    size of the short triangles (the result does not depend on it), at most ``limit``."""
+    m = tri.shape[0]
+    if m == 0:
+        return 0.0, 0.0, 1.0, 1, 1
+    xmin = ymin = np.inf
+    xmax = ymax = -np.inf
+    s_short = 0.0
+    n_short = 0
+    s_all = 0.0
+    for t in range(m):
+        a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
+        ax, ay, bx, by, cx, cy = px[a], py[a], px[b], py[b], px[c], py[c]
+        xmin = min(xmin, min(ax, min(bx, cx)))
+        xmax = max(xmax, max(ax, max(bx, cx)))
+        ymin = min(ymin, min(ay, min(by, cy)))
+        ymax = max(ymax, max(ay, max(by, cy)))
+        area = 0.5 * abs((bx - ax) * (cy - ay) - (cx - ax) * (by - ay))
+        e1 = (bx - ax) ** 2 + (by - ay) ** 2
+        e2 = (cx - ax) ** 2 + (cy - ay) ** 2
+        e3 = (cx - bx) ** 2 + (cy - by) ** 2
+        s_all += area
+        if max(e1, max(e2, e3)) <= max_edge2:
+            s_short += area
+            n_short += 1
+    mean = s_short / n_short if n_short > 0 else s_all / m
+    g = max(math.sqrt(mean), 1e-3)
+    w = xmax - xmin
+    h = ymax - ymin
+    while (int(w / g) + 1) * (int(h / g) + 1) > limit:
+        g *= 1.25
+    return xmin, ymin, g, int(w / g) + 1, int(h / g) + 1
+
 
 @numba.njit(cache=True, nogil=True)
 def _bucket_triangles(tri, px, py, x0, y0, g, nx, ny):
@@ -100,101 +173,291 @@ def _bucket_triangles(tri, px, py, x0, y0, g, nx, ny):
     return counts, ids
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _find(x, y, tri, px, py, counts, ids, x0, y0, g, nx, ny):
+    """(the first bucketed triangle holding (x, y), edges included, or −1; the smallest
+    barycentric coordinate of (x, y) in it)."""
+    i = int((x - x0) / g)
+    j = int((y - y0) / g)
+    if i < 0 or j < 0 or i >= nx or j >= ny:
+        return -1, 0.0
+    c = j * nx + i
+    for k in range(counts[c], counts[c + 1]):
+        t = ids[k]
+        a, b, cc = tri[t, 0], tri[t, 1], tri[t, 2]
+        ax, ay = px[a], py[a]
+        bx, by = px[b], py[b]
+        cx, cy = px[cc], py[cc]
+        det = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
+        if det == 0.0:
+            continue
+        l1 = ((bx - x) * (cy - y) - (cx - x) * (by - y)) / det
+        l2 = ((cx - x) * (ay - y) - (ax - x) * (cy - y)) / det
+        l3 = 1.0 - l1 - l2
+        eps = -1e-12
+        if l1 < eps or l2 < eps or l3 < eps:
+            continue
+        return t, min(l1, min(l2, l3))
+    return -1, 0.0
+
+
 @numba.njit(cache=True, nogil=True)
-def _test_points(qx, qy, qz, tri, px, py, pz, counts, ids, x0, y0, g, nx, ny, min_edge2, max_edge2):
-    """For each query point: (distance to its facet's plane, largest vertex angle in
-    radians, whether the facet may still be densified); NaN where outside the TIN."""
+def _update(qx, qy, qz, alive, fv, dist, ang, open_, out, redo, tri, px, py, pz, counts, ids, x0, y0, g, nx, ny,
+            min_edge2, max_edge2, dmax):
+    """Re-test the live candidates whose facet is new (``tri`` holds the new triangles).
+
+    Per candidate: ``fv`` its facet's vertex ids (−1: outside the TIN), ``dist`` the
+    distance to the facet's plane, ``ang`` the largest angle to its vertices (radians),
+    ``open_`` whether the facet may still be densified (the angle is left at inf where
+    the distance or ``open_`` already fails), ``out`` whether it is to be tested
+    against the nearest ground point instead (outside the TIN or in a facet with an edge
+    longer than max_edge). Sets ``redo`` where the verdict may have changed; returns how
+    many of those are ``out``."""
     n = qx.shape[0]
-    dist = np.full(n, np.nan)
-    ang = np.full(n, np.nan)
-    open_ = np.zeros(n, np.bool_)
-    tid = np.full(n, -1, np.int64)
+    nout = 0
     for q in range(n):
-        x, y, z = qx[q], qy[q], qz[q]
+        redo[q] = False
+        if not alive[q]:
+            continue
+        x, y = qx[q], qy[q]
         i = int((x - x0) / g)
         j = int((y - y0) / g)
-        if i < 0 or j < 0 or i >= nx or j >= ny:
+        if i < 0 or j < 0 or i >= nx or j >= ny or counts[j * nx + i + 1] == counts[j * nx + i]:
+            t, lmin = -1, 0.0  # no new triangle near: the same facet (checked here: much faster)
+        else:
+            t, lmin = _find(x, y, tri, px, py, counts, ids, x0, y0, g, nx, ny)
+        a = fv[q, 0]
+        if t >= 0 and a >= 0 and lmin < 1e-9:
+            # on an edge of a new triangle: is its own facet gone too? (the new triangles
+            # cover the destroyed ones, so: does its centroid lie in one of them?)
+            b, c = fv[q, 1], fv[q, 2]
+            gx = (px[a] + px[b] + px[c]) / 3.0
+            gy = (py[a] + py[b] + py[c]) / 3.0
+            if _find(gx, gy, tri, px, py, counts, ids, x0, y0, g, nx, ny)[0] < 0:
+                t = -1
+        if t < 0:  # same facet (strictly inside a new triangle means its facet is gone), or still outside the TIN
+            if out[q]:
+                redo[q] = True  # tested against the nearest ground point, which may be new
+                nout += 1
             continue
-        c = j * nx + i
-        for k in range(counts[c], counts[c + 1]):
-            t = ids[k]
-            a, b, cc = tri[t, 0], tri[t, 1], tri[t, 2]
-            ax, ay = px[a], py[a]
-            bx, by = px[b], py[b]
-            cx, cy = px[cc], py[cc]
-            det = (bx - ax) * (cy - ay) - (cx - ax) * (by - ay)
-            if det == 0.0:
-                continue
-            l1 = ((bx - x) * (cy - y) - (cx - x) * (by - y)) / det
-            l2 = ((cx - x) * (ay - y) - (ax - x) * (cy - y)) / det
-            l3 = 1.0 - l1 - l2
-            eps = -1e-12
-            if l1 < eps or l2 < eps or l3 < eps:
-                continue
-            e1 = (bx - ax) ** 2 + (by - ay) ** 2
-            e2 = (cx - ax) ** 2 + (cy - ay) ** 2
-            e3 = (cx - bx) ** 2 + (cy - by) ** 2
-            emax = max(e1, max(e2, e3))
-            if emax > max_edge2:
-                break  # a long facet (the convex hull's slivers): treated as outside
-            az, bz, cz = pz[a], pz[b], pz[cc]
-            # plane normal
-            ux, uy, uz = bx - ax, by - ay, bz - az
-            vx, vy, vz = cx - ax, cy - ay, cz - az
-            nxv = uy * vz - uz * vy
-            nyv = uz * vx - ux * vz
-            nzv = ux * vy - uy * vx
-            nn = math.sqrt(nxv * nxv + nyv * nyv + nzv * nzv)
-            d = abs(nxv * (x - ax) + nyv * (y - ay) + nzv * (z - az)) / nn
-            best = 0.0
-            for (vx_, vy_, vz_) in ((ax, ay, az), (bx, by, bz), (cx, cy, cz)):
-                r = math.sqrt((x - vx_) ** 2 + (y - vy_) ** 2 + (z - vz_) ** 2)
-                s = 1.0 if r <= d else d / r
-                aa = math.asin(min(1.0, s))
-                if aa > best:
-                    best = aa
-            dist[q] = d
-            ang[q] = best
-            open_[q] = emax >= min_edge2
-            tid[q] = t
-            break
-    return dist, ang, open_, tid
+        redo[q] = True
+        a, b, cc = tri[t, 0], tri[t, 1], tri[t, 2]
+        fv[q, 0] = a
+        fv[q, 1] = b
+        fv[q, 2] = cc
+        ax, ay = px[a], py[a]
+        bx, by = px[b], py[b]
+        cx, cy = px[cc], py[cc]
+        e1 = (bx - ax) ** 2 + (by - ay) ** 2
+        e2 = (cx - ax) ** 2 + (cy - ay) ** 2
+        e3 = (cx - bx) ** 2 + (cy - by) ** 2
+        emax = max(e1, max(e2, e3))
+        if emax > max_edge2:  # a long facet (the convex hull's slivers): treated as outside
+            out[q] = True
+            nout += 1
+            continue
+        out[q] = False
+        z = qz[q]
+        az, bz, cz = pz[a], pz[b], pz[cc]
+        ux, uy, uz = bx - ax, by - ay, bz - az
+        vx, vy, vz = cx - ax, cy - ay, cz - az
+        nxv = uy * vz - uz * vy
+        nyv = uz * vx - ux * vz
+        nzv = ux * vy - uy * vx
+        nn = math.sqrt(nxv * nxv + nyv * nyv + nzv * nzv)
+        d = abs(nxv * (x - ax) + nyv * (y - ay) + nzv * (z - az)) / nn
+        dist[q] = d
+        open_[q] = emax >= min_edge2
+        if d > dmax or not open_[q]:
+            ang[q] = np.inf  # cannot pass anyway: spare the angles
+            continue
+        smax = 0.0  # the largest angle is arcsin of the largest d / r (arcsin is monotonic)
+        for (vx_, vy_, vz_) in ((ax, ay, az), (bx, by, bz), (cx, cy, cz)):
+            r = math.sqrt((x - vx_) ** 2 + (y - vy_) ** 2 + (z - vz_) ** 2)
+            s = 1.0 if r <= d else d / r
+            if s > smax:
+                smax = s
+        ang[q] = math.asin(min(1.0, smax))
+    return nout
 
 
-def _locate_test(dt, qx, qy, qz, min_edge, max_edge, tri=None):
-    """(distance, angle, open, facet key) of query points in the current TIN; the key
-    identifies the facet by its sorted vertex ids (−1 outside the TIN)."""
-    pts = dt.points
-    if tri is None:
-        tri = np.ascontiguousarray(dt.triangles, dtype=np.int64)
-    px, py, pz = pts[:, 0].copy(), pts[:, 1].copy(), pts[:, 2].copy()
-    px[0] = py[0] = pz[0] = 0.0  # the infinite vertex, never referenced by finite triangles
-    fin = pts[1:]
-    x0, y0 = float(fin[:, 0].min()), float(fin[:, 1].min())
-    w = float(fin[:, 0].max()) - x0
-    h = float(fin[:, 1].max()) - y0
-    g = max(math.sqrt(max(w * h, 1e-6) / max(len(tri), 1)) * 1.5, 1e-3)
-    nx, ny = int(w / g) + 1, int(h / g) + 1
-    counts, ids = _bucket_triangles(tri, px, py, x0, y0, g, nx, ny)
-    d, a, o, t = _test_points(qx, qy, qz, tri, px, py, pz, counts, ids, x0, y0, g, nx, ny, min_edge * min_edge,
-                              max_edge * max_edge)
-    keys = np.full(len(qx), -1, np.int64)
-    ok = t >= 0
-    keys[ok] = _facet_keys(tri[t[ok]])
-    return d, a, o, keys
+def _point_grid_shape(gx, gy):
+    """(x0, y0, cell, nx, ny) of a bucket grid for points: about 4 a cell on average."""
+    x0, y0 = float(gx.min()), float(gy.min())
+    w, h = float(gx.max()) - x0, float(gy.max()) - y0
+    c = max(2.0 * math.sqrt(w * h / len(gx)), 1e-3)
+    while (int(w / c) + 1) * (int(h / c) + 1) > len(gx) + 1024:  # (points along a line)
+        c *= 2.0
+    return x0, y0, c, int(w / c) + 1, int(h / c) + 1
 
 
-def _facet_keys(tri: np.ndarray) -> np.ndarray:
-    """One int64 per triangle from its sorted vertex ids (ids < 2^21)."""
-    s = np.sort(tri, axis=1).astype(np.int64)
-    return (s[:, 0] << 42) | (s[:, 1] << 21) | s[:, 2]
+@numba.njit(cache=True, nogil=True)
+def _point_grid(gx, gy, x0, y0, h, nx, ny):
+    """CSR bucket grid of points: (counts, order)."""
+    n = gx.shape[0]
+    counts = np.zeros(nx * ny + 1, np.int64)
+    cell = np.empty(n, np.int64)
+    for k in range(n):
+        i = min(max(int((gx[k] - x0) / h), 0), nx - 1)
+        j = min(max(int((gy[k] - y0) / h), 0), ny - 1)
+        cell[k] = j * nx + i
+        counts[cell[k] + 1] += 1
+    for k in range(1, nx * ny + 1):
+        counts[k] += counts[k - 1]
+    fill = counts[:-1].copy()
+    order = np.empty(n, np.int64)
+    for k in range(n):
+        order[fill[cell[k]]] = k
+        fill[cell[k]] += 1
+    return counts, order
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_test(sel, qx, qy, qz, gx, gy, gz, gid, counts, order, x0, y0, h, nx, ny, dist, ang, open_):
+    """Test the candidates ``sel`` against their nearest ground point in 2D (ties: the
+    lowest point id): distance = |dz|, angle = arcsin(|dz| / 3D distance)."""
+    for s in range(sel.shape[0]):
+        q = sel[s]
+        x, y = qx[q], qy[q]
+        ci = int(math.floor((x - x0) / h))
+        cj = int(math.floor((y - y0) / h))
+        r = max(0, max(max(-ci, ci - (nx - 1)), max(-cj, cj - (ny - 1))))  # first ring touching the grid
+        best = np.inf
+        bk = -1
+        while True:
+            for j in range(max(cj - r, 0), min(cj + r, ny - 1) + 1):
+                edge_row = abs(j - cj) == r
+                i = max(ci - r, 0)
+                iend = min(ci + r, nx - 1)
+                while i <= iend:
+                    if edge_row or i == ci - r or i == ci + r:
+                        c = j * nx + i
+                        for k in range(counts[c], counts[c + 1]):
+                            o = order[k]
+                            dx = gx[o] - x
+                            dy = gy[o] - y
+                            d2 = dx * dx + dy * dy
+                            if d2 < best or (d2 == best and gid[o] < gid[bk]):
+                                best = d2
+                                bk = o
+                        i += 1
+                    else:
+                        i = ci + r  # jump to the ring's right side
+            if bk >= 0 and best <= (r * h) * (r * h):
+                break
+            if ci - r <= 0 and cj - r <= 0 and ci + r >= nx - 1 and cj + r >= ny - 1:
+                break  # the whole grid is searched
+            r += 1
+        if bk < 0:
+            continue
+        dd = math.sqrt(best)
+        dz = abs(qz[q] - gz[bk])
+        rr = math.sqrt(dd * dd + dz * dz)
+        dist[q] = dz
+        ang[q] = math.asin(min(1.0, dz / max(rr, 1e-12) if rr > 0 else 0.0))
+        open_[q] = True
+
+
+@numba.njit(cache=True, nogil=True)
+def _accept(alive, redo, open_, dist, ang, dmax, amax):
+    """Positions of the re-tested candidates that pass (and are no longer live)."""
+    n = alive.shape[0]
+    pos = np.empty(n, np.int64)
+    m = 0
+    for q in range(n):
+        if redo[q] and alive[q] and open_[q] and dist[q] <= dmax and ang[q] <= amax:
+            pos[m] = q
+            m += 1
+            alive[q] = False
+    return pos[:m].copy()
+
+
+@numba.njit(cache=True, nogil=True)
+def _new_xy(idx, x, y, xb, yb, table):
+    """Which of the points ``idx`` (in order) have an xy not seen before (exact equality;
+    earlier points of ``idx`` included); records them in the open-addressing ``table``."""
+    size = table.shape[0]
+    mask = np.uint64(size - 1)
+    keep = np.zeros(idx.shape[0], np.bool_)
+    for k in range(idx.shape[0]):
+        p = idx[k]
+        hsh = (np.uint64(xb[p]) * np.uint64(0x9E3779B97F4A7C15)) ^ (np.uint64(yb[p]) * np.uint64(0xC2B2AE3D27D4EB4F))
+        hsh ^= hsh >> np.uint64(29)
+        s = np.int64(hsh & mask)
+        while True:
+            o = table[s]
+            if o < 0:
+                table[s] = p
+                keep[k] = True
+                break
+            if x[o] == x[p] and y[o] == y[p]:
+                break
+            s = (s + 1) & (size - 1)
+    return keep
+
+
+@numba.njit(cache=True, nogil=True)
+def _lowest_per_cell(key, z, ncell):
+    """Position of the lowest point of each occupied cell (ties: the first), by cell."""
+    best = np.full(ncell, -1, np.int64)
+    for k in range(key.shape[0]):
+        c = key[k]
+        if best[c] < 0 or z[k] < z[best[c]]:
+            best[c] = k
+    m = 0
+    for c in range(ncell):
+        if best[c] >= 0:
+            best[m] = best[c]
+            m += 1
+    return best[:m].copy()
 
 
 def _sorted(idx, x, y, cell=8.0):
-    """Indices ordered along rows of cells, so insertion into the TIN walks short distances."""
-    gx = np.floor(x[idx] / cell)
-    gy = np.floor(y[idx] / cell)
-    return idx[np.lexsort((x[idx], gx, gy))]
+    """Indices ordered along rows of cells, so insertion into the TIN walks short distances
+    (by row, then x: the same as by row, column, x; ties keep their order)."""
+    return idx[np.lexsort((x[idx], np.floor(y[idx] / cell)))]
+
+
+class _Tin:
+    """startinpy TIN plus a copy of its vertex coordinates (id 0: the infinite vertex)."""
+
+    def __init__(self, x, y, z, capacity):
+        import startinpy
+
+        self.dt = startinpy.DT()
+        self.dt.snap_tolerance = 1e-6
+        self.x, self.y, self.z = x, y, z
+        self.xb, self.yb = (x + 0.0).view(np.int64), (y + 0.0).view(np.int64)  # +0.0: no −0.0
+        self.table = np.full(1 << int(capacity + capacity // 2 + 16).bit_length(), -1, np.int64)  # ≤ 2/3 full
+        self.px = np.zeros(capacity + 1)
+        self.py = np.zeros(capacity + 1)
+        self.pz = np.zeros(capacity + 1)
+        self.nv = 0  # finite vertices, ids 1..nv
+
+    def insert(self, idx):
+        """Insert the points ``idx`` in this order (exact xy duplicates of earlier points
+        are left out: startinpy would keep the first anyway)."""
+        idx = idx[_new_xy(idx, self.x, self.y, self.xb, self.yb, self.table)]
+        if len(idx) == 0:
+            return
+        self.dt.insert(np.column_stack([self.x[idx], self.y[idx], self.z[idx]]))
+        n0, n1 = self.nv, self.dt.number_of_vertices()
+        if n1 == n0 + len(idx):  # ids in insertion order
+            self.px[n0 + 1:n1 + 1] = self.x[idx]
+            self.py[n0 + 1:n1 + 1] = self.y[idx]
+            self.pz[n0 + 1:n1 + 1] = self.z[idx]
+        else:  # startinpy snapped a near-duplicate: read its vertices back
+            pts = self.dt.points
+            self.px[:n1 + 1], self.py[:n1 + 1], self.pz[:n1 + 1] = pts[:, 0], pts[:, 1], pts[:, 2]
+            self.px[0] = self.py[0] = self.pz[0] = 0.0
+        self.nv = n1
+
+    def triangles_since(self, nv0):
+        """Triangles (vertex ids, int64) with a vertex inserted after the first ``nv0``."""
+        tri = np.ascontiguousarray(self.dt.triangles)
+        if len(tri) == 0:
+            return np.zeros((0, 3), np.int64)
+        return _new_triangles(tri.view(np.int64), nv0)
 
 
 @register("ptin", PtinParams, description="progressive TIN densification from the lowest points",
@@ -202,12 +465,12 @@ def _sorted(idx, x, y, cell=8.0):
 def ptin(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PtinParams | None = None, *,
          return_number=None, number_of_returns=None, **_ignored) -> np.ndarray:
     """Boolean ground mask of the points (float64 local coordinates)."""
-    import startinpy
-    from scipy.spatial import cKDTree
-
     from .smrf import candidates
 
     p = params or PtinParams()
+    x = np.ascontiguousarray(x, np.float64)
+    y = np.ascontiguousarray(y, np.float64)
+    z = np.ascontiguousarray(z, np.float64)
     n = len(x)
     ground = np.zeros(n, bool)
     if n == 0:
@@ -219,11 +482,16 @@ def ptin(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PtinParams | None 
     # seeds: lowest candidate per seed cell
     gx = np.floor(x[ci] / p.seed_cell).astype(np.int64)
     gy = np.floor(y[ci] / p.seed_cell).astype(np.int64)
-    key = (gy - gy.min()) * (int(gx.max() - gx.min()) + 1) + (gx - gx.min())
-    order = np.lexsort((z[ci], key))
-    first = np.ones(len(order), bool)
-    first[1:] = key[order][1:] != key[order][:-1]
-    seeds = ci[order[first]]
+    ncol = int(gx.max() - gx.min()) + 1
+    ncell = (int(gy.max() - gy.min()) + 1) * ncol
+    key = (gy - gy.min()) * ncol + (gx - gx.min())
+    if ncell <= 4 * len(ci) + 1_000_000:
+        seeds = ci[_lowest_per_cell(key, z[ci], ncell)]
+    else:  # very sparse: sort instead of a dense cell array
+        order = np.lexsort((z[ci], key))
+        first = np.ones(len(order), bool)
+        first[1:] = key[order][1:] != key[order][:-1]
+        seeds = ci[order[first]]
     r = p.seed_radius_cells() if p.max_building_size > 0 else 0
     if r > 0:  # drop seeds on objects: above the opening of the seed surface
         from ._raster import CellGrid
@@ -235,56 +503,55 @@ def ptin(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PtinParams | None 
         with np.errstate(invalid="ignore"):
             seeds = seeds[~((z[seeds] - sg.at_points(o)) > p.seed_height)]
     ground[seeds] = True
-    dt = startinpy.DT()
-    dt.snap_tolerance = 1e-6
-    ins = _sorted(seeds, x, y, p.seed_cell)
-    dt.insert(np.column_stack([x[ins], y[ins], z[ins]]))
     todo = ci[~ground[ci]]
+    nq = len(todo)
+    tin = _Tin(x, y, z, len(seeds) + nq)
+    tin.insert(_sorted(seeds, x, y, p.seed_cell))
+    qx, qy, qz = x[todo], y[todo], z[todo]
+    # per live candidate: facet, verdict (see _update)
+    alive = np.ones(nq, bool)
+    fv = np.full((nq, 3), -1, np.int64)
+    dist = np.full(nq, np.nan)
+    ang = np.full(nq, np.nan)
+    open_ = np.zeros(nq, bool)
+    out = np.ones(nq, bool)
+    redo = np.zeros(nq, bool)
+    gpts = [seeds]  # ground points so far (the nearest-point test uses all, duplicates included)
     amax = math.radians(p.iteration_angle)
     max_edge = 3.0 * p.seed_cell
-    # Only points whose facet changed need testing again: an unchanged facet gives the
-    # same verdict. Facets are tracked by key while vertex ids fit in 21 bits.
-    d = a = open_ = keys = None
+    n_live = nq
+    nv_seen = 0  # vertices of the TIN when the verdicts were last brought up to date
+
+    def refresh(min_edge):
+        nonlocal nv_seen
+        tri = tin.triangles_since(nv_seen)
+        nv_seen = tin.nv
+        x0, y0, g, nx, ny = _triangle_grid(tri, tin.px, tin.py, max_edge * max_edge, 4 * (len(tri) + n_live) + 1024)
+        counts, ids = _bucket_triangles(tri, tin.px, tin.py, x0, y0, g, nx, ny)
+        return _update(qx, qy, qz, alive, fv, dist, ang, open_, out, redo, tri, tin.px, tin.py, tin.pz, counts, ids,
+                       x0, y0, g, nx, ny, min_edge * min_edge, max_edge * max_edge, p.iteration_distance)
+
     for _ in range(p.max_iterations):
-        if len(todo) == 0 or dt.number_of_vertices() < 3:
+        if n_live == 0 or tin.nv < 3:
             break
-        tri = np.ascontiguousarray(dt.triangles, dtype=np.int64)
-        trackable = dt.number_of_vertices() < (1 << 21) - 1
-        if d is None or not trackable:
-            redo = np.ones(len(todo), bool)
-            d = np.full(len(todo), np.nan)
-            a = np.full(len(todo), np.nan)
-            open_ = np.zeros(len(todo), bool)
-            keys = np.full(len(todo), -1, np.int64)
-        else:
-            tk = np.sort(_facet_keys(tri))
-            pos = np.minimum(np.searchsorted(tk, keys), len(tk) - 1)
-            redo = (keys < 0) | (tk[pos] != keys)
-        ri = np.nonzero(redo)[0]
-        if len(ri):
-            d[ri], a[ri], open_[ri], keys[ri] = _locate_test(dt, x[todo[ri]], y[todo[ri]], z[todo[ri]], p.min_edge,
-                                                             max_edge, tri)
-        out = redo & (keys < 0)
-        if out.any():  # outside the TIN: test against the nearest ground vertex
-            gi = np.nonzero(ground)[0]
-            tree = cKDTree(np.column_stack([x[gi], y[gi]]))
-            dd, nn = tree.query(np.column_stack([x[todo[out]], y[todo[out]]]))
-            v = gi[nn]
-            dz = np.abs(z[todo[out]] - z[v])
-            r = np.sqrt(dd * dd + dz * dz)
-            d[out] = dz
-            a[out] = np.arcsin(np.minimum(1.0, np.where(r > 0, dz / np.maximum(r, 1e-12), 0.0)))
-            open_[out] = True
-        acc = redo & open_ & (d <= p.iteration_distance) & (a <= amax)
-        if not acc.any():
+        if refresh(p.min_edge):  # some are outside the TIN: test against the nearest ground point
+            gi = np.concatenate(gpts)
+            gx, gy, gz = x[gi], y[gi], z[gi]
+            x0, y0, c, nx, ny = _point_grid_shape(gx, gy)
+            counts, pord = _point_grid(gx, gy, x0, y0, c, nx, ny)
+            _nearest_test(np.nonzero(redo & out)[0], qx, qy, qz, gx, gy, gz, gi, counts, pord, x0, y0, c, nx, ny,
+                          dist, ang, open_)
+        acc = _accept(alive, redo, open_, dist, ang, p.iteration_distance, amax)
+        if len(acc) == 0:
             break
         new = todo[acc]
         ground[new] = True
-        ins = _sorted(new, x, y)
-        dt.insert(np.column_stack([x[ins], y[ins], z[ins]]))
-        keep = ~acc
-        todo, d, a, open_, keys = todo[keep], d[keep], a[keep], open_[keep], keys[keep]
-    if p.final_distance > 0 and len(todo):
-        d, _, _, _ = _locate_test(dt, x[todo], y[todo], z[todo], 0.0, max_edge)
-        ground[todo[np.nan_to_num(d, nan=np.inf) <= p.final_distance]] = True
+        n_live -= len(acc)
+        gpts.append(new)
+        tin.insert(_sorted(new, x, y))
+    if p.final_distance > 0 and n_live:
+        if tin.nv != nv_seen and tin.nv >= 3:
+            refresh(0.0)
+        fin = alive & ~out & (np.nan_to_num(dist, nan=np.inf) <= p.final_distance)
+        ground[todo[fin]] = True
     return ground
