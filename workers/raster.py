@@ -263,6 +263,7 @@ def tin_surface(win: RasterWindow, x, y, z, max_edge: float | None = None, margi
     dt = startinpy.DT()
     dt.insert(np.column_stack([x, y, z]), insertionstrategy="AsIs")
     if dt.number_of_triangles() == 0:
+        del dt
         return out
     if margin is None:
         rows, cols = slice(0, h), slice(0, w)
@@ -294,6 +295,9 @@ def tin_surface(win: RasterWindow, x, y, z, max_edge: float | None = None, margi
         long_tri = longest > max_edge
         if long_tri.any():
             out[_rasterise_triangles(win, a[long_tri], b[long_tri], c[long_tri])] = np.nan
+    # startinpy's DT must be freed by the thread that made it: drop it now, even if a
+    # sampling profiler (Dask's) still holds this frame
+    del dt
     return out
 
 

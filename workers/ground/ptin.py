@@ -554,4 +554,5 @@ def ptin(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PtinParams | None 
             refresh(0.0)
         fin = alive & ~out & (np.nan_to_num(dist, nan=np.inf) <= p.final_distance)
         ground[todo[fin]] = True
+    tin.dt = None  # freed by this thread (startinpy's DT is unsendable), whoever holds this frame
     return ground
