@@ -32,7 +32,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))  # run from a checkout without installing
 
 import laspy
-import numpy as np
 
 
 def decode_all(paths) -> tuple[float, int]:
@@ -44,6 +43,16 @@ def decode_all(paths) -> tuple[float, int]:
                 n += len(pts.x)  # scaled coordinates, as the pipeline needs them
                 _ = pts.y, pts.z, pts.classification
     return time.perf_counter() - t0, n
+
+
+def add_stage_times(stages: dict, results) -> None:
+    """Append this run's per-stage seconds, summed over the chunks, to ``stages``."""
+    tot = defaultdict(float)
+    for r in results:
+        for k, v in r.timings.items():
+            tot[k] += v
+    for k, v in tot.items():
+        stages[k].append(v)
 
 
 def main(argv=None) -> int:
@@ -100,12 +109,7 @@ def main(argv=None) -> int:
         res = run_serial(spec)
         ser.append(time.perf_counter() - t0)
         n_chunks = len(res)
-        tot = defaultdict(float)
-        for r in res:
-            for k, v in r.timings.items():
-                tot[k] += v
-        for k, v in tot.items():
-            stages[k].append(v)
+        add_stage_times(stages, res)
         print(f"run {i}: decode {t:.2f} s, serial pipeline {ser[-1]:.2f} s", file=sys.stderr)
         if "morphology" in base["products"]:
             # the same job without the morphology layers, in the same run: what they add
@@ -115,12 +119,7 @@ def main(argv=None) -> int:
             t0 = time.perf_counter()
             res0 = run_serial(spec)
             without.append(time.perf_counter() - t0)
-            tot0 = defaultdict(float)
-            for r in res0:
-                for k, v in r.timings.items():
-                    tot0[k] += v
-            for k, v in tot0.items():
-                stages_without[k].append(v)
+            add_stage_times(stages_without, res0)
             print(f"run {i}: serial pipeline without morphology {without[-1]:.2f} s", file=sys.stderr)
 
     if not args.no_dask:

@@ -399,6 +399,31 @@ def _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, nmean,
                 out_mean[o] = _mean_as_numpy(vals, nmean)
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _scan_slab(xs, ys, zs, i, xi, yi, zi, g2, j0, j1, step, k, bd, bi):
+    """Candidates j0, j0 + step, … (not j1) of a z-sorted cell, away from zi, until the z
+    gap alone (with g2, the cell's squared horizontal distance) beats the k-th distance;
+    closer ones are inserted into the sorted (bd, bi)."""
+    for j in range(j0, j1, step):
+        dz = zs[j] - zi
+        if g2 + dz * dz >= bd[k - 1]:
+            break
+        if j == i:
+            continue
+        dx = xs[j] - xi
+        dy = ys[j] - yi
+        d2 = dx * dx + dy * dy
+        d2 += dz * dz
+        if d2 < bd[k - 1]:
+            t = k - 1
+            while t > 0 and bd[t - 1] > d2:
+                bd[t] = bd[t - 1]
+                bi[t] = bi[t - 1]
+                t -= 1
+            bd[t] = d2
+            bi[t] = j
+
+
 @numba.njit(cache=True, nogil=True)
 def _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, full, out_d, out_i,
                 nmean, cap, jcol, out_mean, out_j):
@@ -441,42 +466,8 @@ def _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, full, o
                         a0 = start[c]
                         a1 = start[c + 1]
                         m = _lower_bound(zs, a0, a1, zi)
-                        for j in range(m, a1):
-                            dz = zs[j] - zi
-                            if g2 + dz * dz >= bd[k - 1]:
-                                break
-                            if j == i:
-                                continue
-                            dx = xs[j] - xi
-                            dy = ys[j] - yi
-                            d2 = dx * dx + dy * dy
-                            d2 += dz * dz
-                            if d2 < bd[k - 1]:
-                                t = k - 1
-                                while t > 0 and bd[t - 1] > d2:
-                                    bd[t] = bd[t - 1]
-                                    bi[t] = bi[t - 1]
-                                    t -= 1
-                                bd[t] = d2
-                                bi[t] = j
-                        for j in range(m - 1, a0 - 1, -1):
-                            dz = zs[j] - zi
-                            if g2 + dz * dz >= bd[k - 1]:
-                                break
-                            if j == i:
-                                continue
-                            dx = xs[j] - xi
-                            dy = ys[j] - yi
-                            d2 = dx * dx + dy * dy
-                            d2 += dz * dz
-                            if d2 < bd[k - 1]:
-                                t = k - 1
-                                while t > 0 and bd[t - 1] > d2:
-                                    bd[t] = bd[t - 1]
-                                    bi[t] = bi[t - 1]
-                                    t -= 1
-                                bd[t] = d2
-                                bi[t] = j
+                        _scan_slab(xs, ys, zs, i, xi, yi, zi, g2, m, a1, 1, k, bd, bi)  # upwards from zi
+                        _scan_slab(xs, ys, zs, i, xi, yi, zi, g2, m - 1, a0 - 1, -1, k, bd, bi)  # downwards
                     reach = _unvisited_reach(r, ci, cj, ncx, ncy, cell, ex0, ex1, ey0, ey1) - _SLACK
                     if reach == np.inf or r >= maxring or (reach > 0.0 and reach * reach >= bd[k - 1]):
                         break

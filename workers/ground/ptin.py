@@ -140,18 +140,24 @@ def _triangle_grid(tri, px, py, max_edge2, limit):
     return xmin, ymin, g, int(w / g) + 1, int(h / g) + 1
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _triangle_cells(tri, t, px, py, x0, y0, g, nx, ny):
+    """Column and row range (inclusive, clipped to the grid) of triangle t's bounding box."""
+    a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
+    i0 = int((min(px[a], min(px[b], px[c])) - x0) / g)
+    i1 = int((max(px[a], max(px[b], px[c])) - x0) / g)
+    j0 = int((min(py[a], min(py[b], py[c])) - y0) / g)
+    j1 = int((max(py[a], max(py[b], py[c])) - y0) / g)
+    return max(i0, 0), min(i1, nx - 1), max(j0, 0), min(j1, ny - 1)
+
+
 @numba.njit(cache=True, nogil=True)
 def _bucket_triangles(tri, px, py, x0, y0, g, nx, ny):
     """Bucket triangle ids by the grid cells their bounding boxes cover (CSR arrays)."""
     nt = tri.shape[0]
     counts = np.zeros(nx * ny + 1, np.int64)
     for t in range(nt):
-        a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
-        i0 = int((min(px[a], min(px[b], px[c])) - x0) / g)
-        i1 = int((max(px[a], max(px[b], px[c])) - x0) / g)
-        j0 = int((min(py[a], min(py[b], py[c])) - y0) / g)
-        j1 = int((max(py[a], max(py[b], py[c])) - y0) / g)
-        i0 = max(i0, 0); j0 = max(j0, 0); i1 = min(i1, nx - 1); j1 = min(j1, ny - 1)
+        i0, i1, j0, j1 = _triangle_cells(tri, t, px, py, x0, y0, g, nx, ny)
         for j in range(j0, j1 + 1):
             for i in range(i0, i1 + 1):
                 counts[j * nx + i + 1] += 1
@@ -160,12 +166,7 @@ def _bucket_triangles(tri, px, py, x0, y0, g, nx, ny):
     fill = counts[:-1].copy()
     ids = np.empty(counts[-1], np.int64)
     for t in range(nt):
-        a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
-        i0 = int((min(px[a], min(px[b], px[c])) - x0) / g)
-        i1 = int((max(px[a], max(px[b], px[c])) - x0) / g)
-        j0 = int((min(py[a], min(py[b], py[c])) - y0) / g)
-        j1 = int((max(py[a], max(py[b], py[c])) - y0) / g)
-        i0 = max(i0, 0); j0 = max(j0, 0); i1 = min(i1, nx - 1); j1 = min(j1, ny - 1)
+        i0, i1, j0, j1 = _triangle_cells(tri, t, px, py, x0, y0, g, nx, ny)
         for j in range(j0, j1 + 1):
             for i in range(i0, i1 + 1):
                 ids[fill[j * nx + i]] = t
