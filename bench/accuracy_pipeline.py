@@ -21,11 +21,11 @@ from scipy import ndimage
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from catalog.db import Catalog  # noqa: E402
-from catalog.scan import scan  # noqa: E402
-from service.job import run_serial  # noqa: E402
-from service.spec import JobSpec  # noqa: E402
-from workers.synthetic import make_scene, sample_points, write_tiles  # noqa: E402
+from pointmill.catalog.db import Catalog  # noqa: E402
+from pointmill.catalog.scan import scan  # noqa: E402
+from pointmill.service.job import run_serial  # noqa: E402
+from pointmill.service.spec import JobSpec  # noqa: E402
+from pointmill.testing.synthetic import make_scene, sample_points, write_tiles  # noqa: E402
 
 BOUNDS = (499800.0, 5699700.0, 500100.0, 5700000.0)
 

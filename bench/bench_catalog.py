@@ -106,8 +106,8 @@ def generate(root: Path, n_files: int) -> dict:
 
 
 def run_scan(root: Path, db: Path, threads: int) -> dict:
-    from catalog.db import Catalog
-    from catalog.scan import scan
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
 
     with Catalog(db) as cat:
         t0 = time.time()
@@ -126,9 +126,9 @@ def run_scan(root: Path, db: Path, threads: int) -> dict:
 
 def run_plan(db: Path) -> dict:
     """Plan the whole area and stream every chunk (pickled, as if submitted). Run in a fresh process."""
-    from catalog.db import Catalog
-    from catalog.grid import MosaicLayout, TileGrid
-    from catalog.plan import catalog_extent, plan_chunks
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.grid import MosaicLayout, TileGrid
+    from pointmill.catalog.plan import catalog_extent, plan_chunks
 
     t0 = time.time()
     with Catalog(db, readonly=True) as cat:
@@ -156,7 +156,7 @@ def run_plan(db: Path) -> dict:
 
 
 def _synthetic_copc(path: Path, n: int) -> Path:
-    from workers.copc import write_copc
+    from pointmill.testing.copc import write_copc
 
     rng = np.random.default_rng(7)
     x = rng.uniform(600_000, 601_000, n)  # one 1 km LiDAR tile, n / 10^6 points per m2
@@ -169,7 +169,7 @@ def _synthetic_copc(path: Path, n: int) -> Path:
 def run_copc(work: Path, n_synthetic: int) -> list[dict]:
     import laspy
 
-    from workers.copc import copc_node_count, read_copc_box
+    from pointmill.workers.copc import copc_node_count, read_copc_box
 
     out = []
     files = sorted(DATA.glob("*/*.copc.laz")) if DATA.exists() else []

@@ -45,7 +45,7 @@ PUBLISHED = {"samp12": (2.97, 3.15), "samp31": (1.61, 3.39), "samp52": (3.93, 4.
 def _load(path):
     import laspy
 
-    from workers.ground.evaluate import _read_metric, _withheld
+    from pointmill.workers.ground.evaluate import _read_metric, _withheld
 
     las = laspy.read(str(path))
     x, y, z = _read_metric(las)
@@ -57,7 +57,7 @@ def _load(path):
 
 def _dtm_scores(d, ground):
     """median and p95 of |z − DTM| at the vendor's ground points (DTM from ``ground``)."""
-    from workers import raster
+    from pointmill.workers import raster
 
     x, y, z = d["x"], d["y"], d["z"]
     x0, y0 = np.floor(x.min()), np.floor(y.min())
@@ -72,9 +72,9 @@ def _dtm_scores(d, ground):
 
 
 def run(methods, sets, groups, noise_on=True, out=sys.stdout):
-    from workers.ground import METHODS, classify_ground, resolve
-    from workers.ground.evaluate import score
-    from workers.noise import NoiseParams, classify_noise
+    from pointmill.workers.ground import METHODS, classify_ground, resolve
+    from pointmill.workers.ground.evaluate import score
+    from pointmill.workers.noise import NoiseParams, classify_noise
 
     resolve("smrf")
     files = [(g, DATA / f) for g in groups for f in GROUPS[g] if (DATA / f).exists()]
@@ -143,8 +143,8 @@ def _print_block(m, s, rows, rate, out):
 def speed(methods, n_target=1_000_000, density=10.0, out=sys.stdout):
     """points/s of each filter (defaults) on a synthetic urban scene of ~n_target points,
     one core, plus the CSF reference package for comparison."""
-    from workers.ground import classify_ground, resolve
-    from workers.synthetic import make_scene, sample_points
+    from pointmill.workers.ground import classify_ground, resolve
+    from pointmill.testing.synthetic import make_scene, sample_points
 
     side = float(np.ceil(np.sqrt(n_target / density)))
     b = (500000.0, 5700000.0, 500000.0 + side, 5700000.0 + side)

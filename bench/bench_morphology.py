@@ -35,7 +35,7 @@ DATA = ROOT.parent / "shared" / "data"
 def ign_chunk():
     import laspy
 
-    from workers.chunk import PointChunk
+    from pointmill.workers.chunk import PointChunk
 
     files = sorted((DATA / "ign").glob("test_data_770*.laz"))
     if len(files) != 6:
@@ -55,8 +55,8 @@ def ign_chunk():
 
 
 def synthetic_chunk(size: float, density: float):
-    from workers.chunk import PointChunk
-    from workers.synthetic import make_scene, sample_points
+    from pointmill.workers.chunk import PointChunk
+    from pointmill.testing.synthetic import make_scene, sample_points
 
     b = (500000.0, 5700000.0, 500000.0 + size, 5700000.0 + size)
     pts = sample_points(make_scene(seed=11, bounds=b, kind="urban"), density=density)
@@ -67,10 +67,10 @@ def synthetic_chunk(size: float, density: float):
 
 
 def context(tile: float, cell: float, buffer: float):
-    from catalog.grid import MosaicLayout, TileGrid
-    from workers.ground import resolve
-    from workers.noise import NoiseParams
-    from workers.pipeline import JobContext
+    from pointmill.catalog.grid import MosaicLayout, TileGrid
+    from pointmill.workers.ground import resolve
+    from pointmill.workers.noise import NoiseParams
+    from pointmill.workers.pipeline import JobContext
 
     return JobContext(output="", layout=MosaicLayout(TileGrid(tile, cell), 0, 0, 0, 0), crs_wkt="",
                       products=("dsm", "dtm", "chm"), buffer=buffer, ground_method="smrf",
@@ -78,11 +78,11 @@ def context(tile: float, cell: float, buffer: float):
 
 
 def run(name, chunk, tile, mcell, cell, repeat):
-    from workers import raster
-    from workers.buildings import classify_objects, object_rasters
-    from workers.footprints import footprints
-    from workers.morphology import MorphologyParams, buffer_cells_needed, tile_morphology
-    from workers.pipeline import process_points
+    from pointmill.workers import raster
+    from pointmill.workers.buildings import classify_objects, object_rasters
+    from pointmill.workers.footprints import footprints
+    from pointmill.workers.morphology import MorphologyParams, buffer_cells_needed, tile_morphology
+    from pointmill.workers.pipeline import process_points
 
     p = MorphologyParams(cell=mcell, use_classes=False)
     buffer = max(10.0, buffer_cells_needed(p) * cell)

@@ -69,18 +69,18 @@ def main(argv=None) -> int:
                     help="skip the noise stage, as PDAL's reference pipeline has none")
     args = ap.parse_args(argv)
 
-    from catalog.db import Catalog
-    from catalog.scan import scan
-    from service.job import prepare_job, run_serial
-    from service.runner import run_job
-    from service.spec import JobSpec
-    from workers import reader
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
+    from pointmill.service.job import prepare_job, run_serial
+    from pointmill.service.runner import run_job
+    from pointmill.service.spec import JobSpec
+    from pointmill.workers import reader
 
     work = Path(tempfile.mkdtemp(prefix="pointmill-bench-"))
     if args.data:
         data = Path(args.data)
     else:
-        from workers.synthetic import demo_city
+        from pointmill.testing.synthetic import demo_city
 
         data = work / "tiles"
         demo_city(data, seed=0)

@@ -17,7 +17,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 
-from catalog.errors import OptionError, PointmillError
+from pointmill.catalog.errors import OptionError, PointmillError
 
 from .auth import SCOPES, Principal
 from .errors import (AuthError, ClusterError, JobNotFoundError, JobStateError, OutputBusyError, PayloadTooLargeError,

@@ -7,15 +7,15 @@ import importlib
 import logging
 import sys
 
-from catalog.errors import PointmillError
+from pointmill.catalog.errors import PointmillError
 
 # Modules that add sub-commands; each defines register(subparsers).
 COMMAND_MODULES = [
-    "service.cmd_catalog",
-    "service.cmd_run",
-    "service.cmd_ground",
-    "service.cmd_service",
-    "service.cmd_export",
+    "pointmill.service.cmd_catalog",
+    "pointmill.service.cmd_run",
+    "pointmill.service.cmd_ground",
+    "pointmill.service.cmd_service",
+    "pointmill.service.cmd_export",
 ]
 
 

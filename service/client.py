@@ -21,7 +21,7 @@ from typing import Any
 
 import httpx
 
-from catalog.errors import PointmillError
+from pointmill.catalog.errors import PointmillError
 
 TERMINAL = ("succeeded", "partial", "failed", "cancelled")
 

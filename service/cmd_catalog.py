@@ -52,8 +52,8 @@ def _progress_printer(stream=None, every=2.0):
 
 
 def cmd_scan(args) -> int:
-    from catalog.db import Catalog
-    from catalog.scan import scan
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
 
     with Catalog(args.db) as cat:
         res = scan(cat, args.paths, assume_crs=args.assume_crs, threads=args.threads,
@@ -67,7 +67,7 @@ def cmd_scan(args) -> int:
 
 
 def cmd_list(args) -> int:
-    from catalog.db import Catalog
+    from pointmill.catalog.db import Catalog
 
     with Catalog(args.db, readonly=True) as cat:
         status = None if args.status == "all" else args.status
@@ -87,7 +87,7 @@ def cmd_list(args) -> int:
 
 
 def cmd_info(args) -> int:
-    from catalog.db import Catalog
+    from pointmill.catalog.db import Catalog
 
     with Catalog(args.db, readonly=True) as cat:
         s = cat.summary()

@@ -30,9 +30,9 @@ def register(csub):
 
 
 def cmd_assign(args) -> int:
-    from catalog.assign import assign_crs
-    from catalog.db import Catalog
-    from catalog.errors import OptionError
+    from pointmill.catalog.assign import assign_crs
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.errors import OptionError
 
     if args.clear == (args.crs is not None):
         raise OptionError("crs", "give a CRS, or --clear to remove the assignment (not both)")
@@ -47,8 +47,8 @@ def cmd_assign(args) -> int:
 
 
 def cmd_stac(args) -> int:
-    from catalog.db import Catalog
-    from catalog.stac import export_stac
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.stac import export_stac
 
     with Catalog(args.db, readonly=True) as cat:
         coll = export_stac(cat, args.out, collection_id=args.id, title=args.title)
@@ -58,8 +58,8 @@ def cmd_stac(args) -> int:
 
 
 def cmd_vpc(args) -> int:
-    from catalog.db import Catalog
-    from catalog.stac import export_vpc
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.stac import export_vpc
 
     with Catalog(args.db, readonly=True) as cat:
         n = export_vpc(cat, args.out)

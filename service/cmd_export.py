@@ -42,7 +42,7 @@ def register(sub):
 def _group(path):
     import zarr
 
-    from catalog.errors import PointmillError
+    from pointmill.catalog.errors import PointmillError
 
     if not Path(path).exists():
         raise PointmillError(f"no mosaic at {path}")
@@ -65,7 +65,7 @@ def write_cog(mosaic: str, layer: str, out: str) -> Path:
     import rasterio.shutil
     from rasterio.transform import Affine
 
-    from catalog.errors import PointmillError
+    from pointmill.catalog.errors import PointmillError
 
     g = _group(mosaic)
     if layer not in g or tuple(g[layer].metadata.dimension_names or ()) != ("y", "x"):
@@ -132,9 +132,9 @@ def cmd_cog(args) -> int:
 
 
 def cmd_footprints(args) -> int:
-    from workers.footprints import footprints, write_geoparquet
+    from pointmill.workers.footprints import footprints, write_geoparquet
 
-    from catalog.errors import PointmillError
+    from pointmill.catalog.errors import PointmillError
 
     g = _group(args.mosaic)
     if "building_height" not in g:
@@ -150,10 +150,10 @@ def cmd_footprints(args) -> int:
 
 
 def cmd_umep(args) -> int:
-    from workers.morphology import MorphologyParams, write_umep_tables
-    from workers.morphology_stage import MORPH_LAYERS
+    from pointmill.workers.morphology import MorphologyParams, write_umep_tables
+    from pointmill.workers.morphology_stage import MORPH_LAYERS
 
-    from catalog.errors import PointmillError
+    from pointmill.catalog.errors import PointmillError
 
     g = _group(args.mosaic)
     if "lambda_p" not in g:

@@ -40,7 +40,7 @@ def register(sub):
 
 
 def _parse_overrides(items: list[str]) -> dict:
-    from catalog.errors import OptionError
+    from pointmill.catalog.errors import OptionError
 
     out = {}
     for item in items:
@@ -55,15 +55,15 @@ def _parse_overrides(items: list[str]) -> dict:
 
 
 def _resolve(args):
-    from workers.ground import resolve
-    from workers.noise import NoiseParams
+    from pointmill.workers.ground import resolve
+    from pointmill.workers.noise import NoiseParams
 
     params = resolve(args.method, args.preset, _parse_overrides(args.overrides))
     return params, (None if args.no_noise else NoiseParams())
 
 
 def cmd_evaluate_ground(args) -> int:
-    from workers.ground.evaluate import evaluate_file, mean_row
+    from pointmill.workers.ground.evaluate import evaluate_file, mean_row
 
     params, noise = _resolve(args)
     rows = [evaluate_file(f, args.method, params, noise_params=noise) for f in args.files]
@@ -85,7 +85,7 @@ def cmd_evaluate_ground(args) -> int:
 
 
 def cmd_classify(args) -> int:
-    from workers.ground.evaluate import classify_file
+    from pointmill.workers.ground.evaluate import classify_file
 
     params, noise = _resolve(args)
     out = Path(args.out)
@@ -94,7 +94,7 @@ def cmd_classify(args) -> int:
         src = Path(f)
         dst = out / src.name
         if dst.resolve() == src.resolve():
-            from catalog.errors import OptionError
+            from pointmill.catalog.errors import OptionError
 
             raise OptionError("--out", f"{dst} would overwrite its input")
         info = classify_file(src, dst, args.method, params, noise_params=noise, keep_classes=args.keep_classes)

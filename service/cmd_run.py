@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import logging
 import sys
-import time
 from collections import Counter
 from pathlib import Path
 
@@ -43,8 +42,8 @@ def register(sub):
 
 def spec_from_inputs(inputs, out, *, crs=None, assume_crs=None, cell=1.0, tile=500.0, products=None):
     """Scan ``inputs`` into a catalogue beside ``out`` and build the job spec of the common case."""
-    from catalog.db import Catalog
-    from catalog.scan import scan
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
 
     from .cmd_catalog import _progress_printer
     from .spec import JobSpec, SpecError
@@ -99,37 +98,17 @@ def load_spec(args):
 
 def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=None):
     from .job import prepare_job
-    from .runner import ConsoleProgress, run_job
+    from .jobs import run
+    from .runner import ConsoleProgress
 
-    t0 = time.perf_counter()
     prepared = prepare_job(spec)
     print(f"job: {prepared.total} chunks of {spec.tile:g} m (buffer {prepared.context.buffer:g} m), "
           f"cell {spec.cell:g} m, CRS {spec.crs}, products {','.join(spec.products)} -> {spec.output}",
           file=sys.stderr)
     for w in prepared.report_extras.get("warnings", []):
         print(f"warning: {w}", file=sys.stderr)
-    report = run_job(spec, prepared=prepared, scheduler=scheduler, n_workers=n_workers,
-                     progress=None if quiet else ConsoleProgress(interval=2.0))
-    report.elapsed = report.elapsed or (time.perf_counter() - t0)
-    d = report.to_dict()
-    _save_report(spec.output, d)
-    if report_path:
-        Path(report_path).write_text(json.dumps(d, indent=2, default=str))
-    return report
-
-
-def _save_report(output, d):
-    try:
-        import zarr
-
-        g = zarr.open_group(output, mode="r+", use_consolidated=False)
-        g.attrs["pointmill:report"] = json.loads(json.dumps({k: v for k, v in d.items() if k != "extras"},
-                                                            default=str))
-        from workers.writer import consolidate
-
-        consolidate(output)
-    except Exception as exc:  # the mosaic is fine; only the attribute is missing
-        log.warning("could not store the report in %s: %s", output, exc)
+    return run(spec, prepared=prepared, scheduler=scheduler, n_workers=n_workers,
+               progress=None if quiet else ConsoleProgress(interval=2.0), report_path=report_path)
 
 
 def print_report(report, out=sys.stdout):

@@ -1,7 +1,6 @@
 """``pointmill demo``: a synthetic city, end to end, with its error against the truth."""
 from __future__ import annotations
 
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -32,7 +31,7 @@ def dtm_errors(scene, mosaic: str) -> dict:
 
 
 def run_demo(out: str | None = None, seed: int = 0, n_workers: int | None = None) -> int:
-    from workers.synthetic import demo_city
+    from pointmill.testing.synthetic import demo_city
 
     from .cmd_run import execute, print_report, spec_from_inputs
     from .export import quicklook

@@ -2,7 +2,7 @@
 status each maps to is decided in one table, :data:`service.api.ERROR_STATUS`."""
 from __future__ import annotations
 
-from catalog.errors import PointmillError
+from pointmill.catalog.errors import PointmillError
 
 
 class ServiceError(PointmillError):

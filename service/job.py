@@ -10,10 +10,10 @@ import logging
 from dataclasses import dataclass, field
 from typing import Iterator
 
-from catalog.db import Catalog
-from catalog.errors import CatalogError
-from catalog.grid import MosaicLayout, TileGrid
-from catalog.plan import ChunkTask, Plan, catalog_extent, plan_chunks
+from pointmill.catalog.db import Catalog
+from pointmill.catalog.errors import CatalogError
+from pointmill.catalog.grid import MosaicLayout, TileGrid
+from pointmill.catalog.plan import ChunkTask, Plan, catalog_extent, plan_chunks
 
 from .spec import JobSpec, SpecError
 
@@ -65,7 +65,7 @@ def affected_tiles(catalog: Catalog, layout: MosaicLayout, crs: str, buffer: flo
     so the tiles a file no longer covers (it shrank, moved, or went away) are recomputed too.
     The tile rule is the planner's own (:func:`catalog.plan.tiles_meeting`).
     """
-    from catalog.plan import file_boxes_in, tiles_meeting
+    from pointmill.catalog.plan import file_boxes_in, tiles_meeting
 
     footprints = catalog.footprints_since(since_scan)
     if not footprints:
@@ -149,9 +149,9 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     """Validate ``spec`` against its catalogue and get everything ready to run."""
     from pyproj import CRS
 
-    from catalog.transform import plan_transform
-    from workers.pipeline import JobContext
-    from workers.writer import create_mosaic, mosaic_arrays
+    from pointmill.catalog.transform import plan_transform
+    from pointmill.workers.pipeline import JobContext
+    from pointmill.workers.writer import create_mosaic, mosaic_arrays
 
     grid = TileGrid(spec.tile, spec.cell)
     try:
@@ -218,7 +218,7 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     if create_output:
         extra_arrays, extra_coords, extra_attrs = [], {}, {}
         if "morphology" in spec.products:
-            from workers.morphology_stage import morphology_arrays
+            from pointmill.workers.morphology_stage import morphology_arrays
 
             extra_arrays, extra_coords, extra_attrs = morphology_arrays(layout, ctx.morphology_params)
         create_mosaic(spec.output, layout, crs_wkt, mosaic_arrays(layout, spec.products, extra_arrays),
@@ -254,7 +254,7 @@ def run_serial(spec: JobSpec, *, only_tiles: set[tuple[int, int]] | None = None)
     For tests, debugging and tiny jobs; the results equal a distributed run's, since each
     chunk is independent.
     """
-    from workers.pipeline import run_chunk
+    from pointmill.workers.pipeline import run_chunk
 
     prepared = prepare_job(spec, only_tiles=only_tiles)
     return [run_chunk(task, prepared.context) for task in prepared.tasks()]

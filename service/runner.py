@@ -24,7 +24,7 @@ from collections import Counter, deque
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Iterator
 
-from catalog.errors import PointmillError
+from pointmill.catalog.errors import PointmillError
 
 from .errors import ClusterError
 from .machine import (Abort, Cancel, CancelChunks, ChunkDone, ChunkFailed, ChunkState, FinishJob, Halt,
@@ -469,7 +469,7 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
 
         prepared = prepare_job(spec)
     if chunk_fn is None:
-        from workers.pipeline import run_chunk as chunk_fn
+        from pointmill.workers.pipeline import run_chunk as chunk_fn
     if policy is None:
         policy = RetryPolicy(max_attempts=max_attempts)
     ledger = ledger if ledger is not None else MemoryLedger()

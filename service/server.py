@@ -33,8 +33,8 @@ def check_against_catalog(spec: JobSpec) -> None:
     """
     from pyproj import Transformer
 
-    from catalog.db import Catalog
-    from catalog.errors import CatalogError
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.errors import CatalogError
 
     try:
         cat = Catalog(spec.catalog, readonly=True)
@@ -116,8 +116,8 @@ class Service:
 
     @staticmethod
     def rescan(catalog_path: str, paths: list[str], assume_crs: str | None = None) -> None:
-        from catalog.db import Catalog
-        from catalog.scan import scan
+        from pointmill.catalog.db import Catalog
+        from pointmill.catalog.scan import scan
 
         with Catalog(catalog_path) as cat:
             res = scan(cat, paths, assume_crs=assume_crs)

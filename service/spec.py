@@ -11,7 +11,7 @@ from typing import Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from catalog.errors import OptionError, PointmillError
+from pointmill.catalog.errors import OptionError, PointmillError
 
 BASE_PRODUCTS = ("dsm", "dtm", "chm")
 KNOWN_PRODUCTS = BASE_PRODUCTS + ("morphology",)
@@ -48,7 +48,7 @@ class GroundSpec(BaseModel):
         return dict(self.model_extra or {})
 
     def params(self):
-        from workers.ground import resolve
+        from pointmill.workers.ground import resolve
 
         return resolve(self.method, self.preset, self.overrides())
 
@@ -192,7 +192,7 @@ class JobSpec(_Strict):
     @field_validator("noise")
     @classmethod
     def _noise(cls, v):
-        from workers.noise import NoiseParams
+        from pointmill.workers.noise import NoiseParams
 
         try:
             NoiseParams(**v)
@@ -204,7 +204,7 @@ class JobSpec(_Strict):
     @field_validator("morphology")
     @classmethod
     def _morphology(cls, v):
-        from workers.morphology import MorphologyParams
+        from pointmill.workers.morphology import MorphologyParams
 
         try:
             MorphologyParams(**v)
@@ -224,12 +224,12 @@ class JobSpec(_Strict):
 
     # -- derived values -------------------------------------------------------------
     def noise_params(self):
-        from workers.noise import NoiseParams
+        from pointmill.workers.noise import NoiseParams
 
         return NoiseParams(**self.noise)
 
     def morphology_params(self):
-        from workers.morphology import MorphologyParams
+        from pointmill.workers.morphology import MorphologyParams
 
         return MorphologyParams(**self.morphology)
 

@@ -7,14 +7,14 @@ import json
 import pytest
 from fastapi.testclient import TestClient
 
-from service.api import ERROR_STATUS, create_app, status_for
-from service.auth import hash_token
-from service.config import load_settings
-from service.errors import (AuthError, JobNotFoundError, JobStateError, OutputBusyError, PayloadTooLargeError,
+from pointmill.service.api import ERROR_STATUS, create_app, status_for
+from pointmill.service.auth import hash_token
+from pointmill.service.config import load_settings
+from pointmill.service.errors import (AuthError, JobNotFoundError, JobStateError, OutputBusyError, PayloadTooLargeError,
                             ScopeError)
-from service.server import Service
-from service.spec import SpecError
-from service.store import MemoryStore
+from pointmill.service.server import Service
+from pointmill.service.spec import SpecError
+from pointmill.service.store import MemoryStore
 
 READ = "pm_read_token_for_tests_0123456789abcdefghij"
 SUBMIT = "pm_submit_token_for_tests_0123456789abcdefgh"
@@ -23,9 +23,9 @@ BOTH = "pm_both_token_for_tests_0123456789abcdefghijk"
 
 @pytest.fixture(scope="module")
 def catalog(tmp_path_factory):
-    from catalog.db import Catalog
-    from catalog.scan import scan
-    from workers.synthetic import DEFAULT_BOUNDS, write_scene
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
+    from pointmill.testing.synthetic import DEFAULT_BOUNDS, write_scene
 
     d = tmp_path_factory.mktemp("scene")
     x0, y0 = DEFAULT_BOUNDS[:2]
@@ -96,7 +96,7 @@ def test_pbkdf2_token_and_health_without_token(http):
 
 
 def test_tokens_are_not_stored_in_clear(tmp_path):
-    from service.auth import add_token, load_tokens_file, verify_token
+    from pointmill.service.auth import add_token, load_tokens_file, verify_token
 
     f = tmp_path / "tokens.json"
     tok = add_token(f, "ci", ["read", "submit"])
@@ -198,7 +198,7 @@ def test_submit_list_get_cancel_report(http, svc, catalog, tmp_path):
 
 
 def test_job_view_shows_chunks_by_state_and_errors(http, svc, catalog, tmp_path):
-    from service.machine import ChunkState, JobState
+    from pointmill.service.machine import ChunkState, JobState
 
     job = svc.submit(spec_for(catalog, tmp_path))
     svc.store.claim()

@@ -6,11 +6,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from workers.buildings import classify_objects, object_rasters, point_features, with_object_classes
-from workers.chunk import PointChunk
-from workers.morphology import MorphologyParams
-from workers.raster import RasterWindow
-from workers.synthetic import make_scene, sample_points
+from pointmill.workers.buildings import classify_objects, object_rasters, point_features, with_object_classes
+from pointmill.workers.chunk import PointChunk
+from pointmill.workers.morphology import MorphologyParams
+from pointmill.workers.raster import RasterWindow
+from pointmill.testing.synthetic import make_scene, sample_points
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 IGN = sorted((DATA / "ign").glob("test_data_770*.laz")) if DATA.exists() else []
@@ -138,8 +138,8 @@ def test_grid_kernels_match_scipy():
     """The numba box sum, disc opening and bilinear sampling against scipy's."""
     from scipy import ndimage
 
-    from workers.buildings import _CORE_SHARE, _box_sum, _opening_zone
-    from workers.raster import sample_bilinear
+    from pointmill.workers.buildings import _CORE_SHARE, _box_sum, _opening_zone
+    from pointmill.workers.raster import sample_bilinear
 
     rng = np.random.default_rng(4)
     for r in (1, 2, 4):

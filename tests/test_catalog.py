@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 from pyproj import CRS
 
-from catalog.db import Catalog
-from catalog.grid import MosaicLayout, TileGrid
-from catalog.errors import GridError
-from catalog.plan import file_boxes_in, plan_chunks
-from catalog.scan import scan
+from pointmill.catalog.db import Catalog
+from pointmill.catalog.grid import MosaicLayout, TileGrid
+from pointmill.catalog.errors import GridError
+from pointmill.catalog.plan import file_boxes_in, plan_chunks
+from pointmill.catalog.scan import scan
 
 
 def write_las(path, x, y, z, crs="EPSG:25832", point_format=6, version="1.4"):
@@ -86,7 +86,7 @@ def test_rescan_reads_only_new_or_changed_files(tmp_path, monkeypatch):
         write_las(d / f"t{i}.las", *block(500000 + 100 * i, 5700000, seed=i))
     with Catalog(tmp_path / "c.sqlite") as cat:
         scan(cat, [d])
-        import catalog.scan as cs
+        import pointmill.catalog.scan as cs
 
         reads = []
         real = cs.read_header_record
@@ -134,7 +134,7 @@ def test_plan_lists_files_per_buffered_tile(tmp_path):
 
 def test_plan_densifies_edges_across_crs():
     """A box's edges bow when reprojected: corners alone would miss part of the footprint."""
-    from catalog.db import FileRecord
+    from pointmill.catalog.db import FileRecord
 
     wkt = CRS.from_epsg(4326).to_wkt()
     rec = FileRecord(1, "x", 0, 0, None, 1, 6, "1.4", (1, 1, 1), (0, 0, 0), (5.0, 50.0, 0, 11.0, 54.0, 0), False,

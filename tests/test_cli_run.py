@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 import zarr
 
-from service.cli import main
-from service.spec import JobSpec, SpecError
-from workers.synthetic import write_scene
+from pointmill.service.cli import main
+from pointmill.service.spec import JobSpec, SpecError
+from pointmill.testing.synthetic import write_scene
 
 BOUNDS = (500000.0, 5700000.0, 500200.0, 5700200.0)
 
@@ -31,7 +31,7 @@ def test_run_inputs_on_local_cluster_equals_serial_run(tiles, capsys):
     g = zarr.open_group(str(out), mode="r")
     assert g.attrs["proj:epsg"] == 25832  # the inputs' CRS, since --crs was not given
     # same job, serially in this process: identical mosaic, cell by cell
-    from service.job import run_serial
+    from pointmill.service.job import run_serial
 
     spec = JobSpec.parse({**g.attrs["pointmill:spec"], "output": str(root / "serial.zarr")})
     run_serial(spec)

@@ -11,14 +11,14 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
-from service.api import create_app
-from service.auth import hash_token
-from service.client import Client, Conflict, Forbidden, NotFound, SpecRejected, Unauthorized
-from service.config import load_settings
-from service.machine import JobState
-from service.schedules import ScheduleSpec
-from service.server import Service
-from service.sqlstore import SQLiteStore
+from pointmill.service.api import create_app
+from pointmill.service.auth import hash_token
+from pointmill.service.client import Client, Conflict, Forbidden, NotFound, SpecRejected, Unauthorized
+from pointmill.service.config import load_settings
+from pointmill.service.machine import JobState
+from pointmill.service.schedules import ScheduleSpec
+from pointmill.service.server import Service
+from pointmill.service.sqlstore import SQLiteStore
 try:  # tests/ is a package
     from tests.test_runner import FakePrepared, fake_chunk, tasks_for
 except ModuleNotFoundError:  # tests/ on sys.path (rootdir-less runs)
@@ -189,7 +189,7 @@ def test_store_shared_across_service_instances_refuses_same_output(tmp_path, das
     svc.submit(spec(tmp_path, "1"))
     other = Service(svc.settings, store=SQLiteStore(tmp_path / "svc.sqlite"), client=dask_client,
                     checker=lambda s: None, prepare=fake_prepare, chunk_fn=fake_chunk)
-    from service.errors import OutputBusyError
+    from pointmill.service.errors import OutputBusyError
 
     with pytest.raises(OutputBusyError):
         other.submit(spec(tmp_path, "1"))

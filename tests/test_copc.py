@@ -5,8 +5,8 @@ import laspy
 import numpy as np
 import pytest
 
-from catalog.errors import UnreadableFileError
-from workers.copc import copc_node_count, read_copc_box
+from pointmill.catalog.errors import UnreadableFileError
+from pointmill.workers.copc import copc_node_count, read_copc_box
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 COPC_FILES = ["pdal/lone-star.copc.laz", "pdal/1.2-with-color.copc.laz", "misc/autzen_test.copc.laz"]
@@ -72,7 +72,7 @@ def test_plain_laz_is_not_copc(tmp_path):
 
 
 def test_synthetic_copc_round_trip_and_partial_reads(tmp_path):
-    from workers.copc import write_copc
+    from pointmill.testing.copc import write_copc
 
     rng = np.random.default_rng(3)
     n = 60_000

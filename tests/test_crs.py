@@ -6,8 +6,8 @@ import numpy as np
 import pyproj
 import pytest
 
-from catalog.crs import FileCRS, check_plausible, crs_from_header, file_crs_from_user
-from catalog.errors import CRSError
+from pointmill.catalog.crs import FileCRS, check_plausible, crs_from_header, file_crs_from_user
+from pointmill.catalog.errors import CRSError
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 

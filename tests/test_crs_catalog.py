@@ -8,12 +8,12 @@ import pyproj
 import pystac
 import pytest
 
-from catalog.assign import assign_crs, canonical_crs_text
-from catalog.db import Catalog
-from catalog.errors import CatalogError, CRSError
-from catalog.scan import scan
-from catalog.stac import export_stac, export_vpc
-from catalog.vpc import read_vpc
+from pointmill.catalog.assign import assign_crs, canonical_crs_text
+from pointmill.catalog.db import Catalog
+from pointmill.catalog.errors import CatalogError, CRSError
+from pointmill.catalog.scan import scan
+from pointmill.catalog.stac import export_stac, export_vpc
+from pointmill.catalog.vpc import read_vpc
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 
@@ -171,7 +171,7 @@ def test_bad_vpc(tmp_path):
 
 
 def test_cli_assign_crs_and_listing(mixed, capsys):
-    from service.cli import main
+    from pointmill.service.cli import main
 
     cat, d = mixed
     cat.close()

@@ -10,7 +10,7 @@ import pytest
 import shapely
 from shapely.geometry import box
 
-from workers.footprints import footprints, min_area_rectangle, read_geoparquet, write_geoparquet
+from pointmill.workers.footprints import footprints, min_area_rectangle, read_geoparquet, write_geoparquet
 
 CELL = 0.5
 

@@ -4,11 +4,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from catalog.errors import OptionError
-from workers.ground import METHODS, classify_ground, resolve
-from workers.ground.evaluate import score
-from workers.noise import NoiseParams, classify_noise
-from workers.synthetic import make_scene, sample_points
+from pointmill.catalog.errors import OptionError
+from pointmill.workers.ground import METHODS, classify_ground, resolve
+from pointmill.workers.ground.evaluate import score
+from pointmill.workers.noise import NoiseParams, classify_noise
+from pointmill.testing.synthetic import make_scene, sample_points
 
 FILTERS = ("smrf", "pmf", "csf", "ptin")
 ORIGIN = (500000.0, 5700000.0)
@@ -185,7 +185,7 @@ def test_score_by_hand():
 def test_octagon_morphology_matches_scipy_footprints():
     from scipy import ndimage
 
-    from workers.ground._raster import dilate, erode, octagon_parts, progressive_openings
+    from pointmill.workers.ground._raster import dilate, erode, octagon_parts, progressive_openings
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=(60, 70))
@@ -216,7 +216,7 @@ def test_smrf_acceptance_is_pingels_elevation_threshold():
     on flat ground, points 0.3 m above it (grass, kerbs, the foot of a wall) are ground and
     points 0.7 m above it are not. This pins the published behaviour: it is why SMRF with
     its defaults accepts the vendor's 0–0.5 m low vegetation on the IGN urban tiles."""
-    from workers.ground.smrf import smrf
+    from pointmill.workers.ground.smrf import smrf
 
     g = np.arange(0.25, 60.0, 0.5)
     gx, gy = (a.ravel() for a in np.meshgrid(g, g))
@@ -240,7 +240,7 @@ def test_ptin_retests_only_changed_facets_without_changing_the_result(urban, mon
     triangle taken as new) must classify exactly the same points."""
     import importlib
 
-    mod = importlib.import_module("workers.ground.ptin")
+    mod = importlib.import_module("pointmill.workers.ground.ptin")
     params = resolve("ptin", preset)
     fast, _ = _classify(urban, "ptin", params)
     monkeypatch.setattr(mod, "_new_triangles", lambda tri, nv0: np.ascontiguousarray(tri))

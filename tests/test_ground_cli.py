@@ -7,8 +7,8 @@ import laspy
 import numpy as np
 import pytest
 
-from service.cli import main
-from workers.synthetic import make_scene, sample_points, write_tiles
+from pointmill.service.cli import main
+from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
 
 ORIGIN = (500000.0, 5700000.0)
 

@@ -20,9 +20,9 @@ PDAL_SMRF = {"samp12": 3.15, "samp31": 3.39, "samp52": 4.45}
 
 
 def _run(path, method, preset=None):
-    from workers.ground import resolve
-    from workers.ground.evaluate import evaluate_file
-    from workers.noise import NoiseParams
+    from pointmill.workers.ground import resolve
+    from pointmill.workers.ground.evaluate import evaluate_file
+    from pointmill.workers.noise import NoiseParams
 
     return evaluate_file(path, method, resolve(method, preset), noise_params=NoiseParams())
 
@@ -64,10 +64,10 @@ def test_ign_urban_kappa():
 def test_forest_dtm_against_vendor_ground(name):
     import laspy
 
-    from workers import raster
-    from workers.ground import classify_ground, resolve
-    from workers.ground.evaluate import _read_metric
-    from workers.noise import classify_noise
+    from pointmill.workers import raster
+    from pointmill.workers.ground import classify_ground, resolve
+    from pointmill.workers.ground.evaluate import _read_metric
+    from pointmill.workers.noise import classify_noise
 
     las = laspy.read(str(DATA / name))
     x, y, z = _read_metric(las)

@@ -5,12 +5,12 @@ import numpy as np
 import pytest
 from pyproj import Transformer
 
-from catalog.db import Catalog
-from catalog.scan import scan
-from service.job import prepare_job
-from service.spec import JobSpec, SpecError
-from workers.reader import read_chunk
-from workers.synthetic import make_scene, sample_points, write_tiles
+from pointmill.catalog.db import Catalog
+from pointmill.catalog.scan import scan
+from pointmill.service.job import prepare_job
+from pointmill.service.spec import JobSpec, SpecError
+from pointmill.workers.reader import read_chunk
+from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
 
 
 def test_helmert_option_is_validated():

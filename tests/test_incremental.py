@@ -15,12 +15,12 @@ import numpy as np
 import pytest
 import zarr
 
-from catalog.db import Catalog
-from catalog.scan import scan
-from service.cli import main
-from service.job import prepare_job, run_serial
-from service.spec import JobSpec, SpecError
-from workers.synthetic import make_scene, sample_points, write_tiles
+from pointmill.catalog.db import Catalog
+from pointmill.catalog.scan import scan
+from pointmill.service.cli import main
+from pointmill.service.job import prepare_job, run_serial
+from pointmill.service.spec import JobSpec, SpecError
+from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
 
 TILE, BUFFER = 50.0, 15.0
 LAYERS = ("dsm", "dtm", "chm", "dtm_filled")
@@ -232,8 +232,8 @@ def test_incremental_keeps_the_mosaic_layout_and_options(tmp_path):
 
 
 def test_history_keeps_the_footprint_a_rescan_or_crs_assignment_replaced(tmp_path):
-    from catalog.assign import assign_crs
-    from catalog.plan import file_boxes_in
+    from pointmill.catalog.assign import assign_crs
+    from pointmill.catalog.plan import file_boxes_in
 
     from .test_catalog import block, write_las
 

@@ -21,12 +21,12 @@ import pytest
 import zarr
 from pyproj import CRS
 
-from catalog.db import Catalog
-from catalog.scan import scan
-from catalog.transform import apply_transform, plan_transform
-from service.job import prepare_job, run_serial
-from service.spec import JobSpec
-from workers.synthetic import make_scene, sample_points, write_tiles
+from pointmill.catalog.db import Catalog
+from pointmill.catalog.scan import scan
+from pointmill.catalog.transform import apply_transform, plan_transform
+from pointmill.service.job import prepare_job, run_serial
+from pointmill.service.spec import JobSpec
+from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
 
 MOSAIC = "EPSG:25832+5783"
 CRSS = ("EPSG:25832+5783", "EPSG:25833+5785", "EPSG:31468+5783")

@@ -10,8 +10,8 @@ import shapely
 from pydantic import ValidationError
 from shapely.geometry import Polygon, box
 
-from catalog.errors import OptionError
-from workers.morphology import (
+from pointmill.catalog.errors import OptionError
+from pointmill.workers.morphology import (
     LAYERS_2D,
     LAYERS_DIR,
     MorphologyParams,
@@ -409,7 +409,7 @@ def test_umep_table_format():
 
 
 def test_job_spec_validates_morphology_options():
-    from service.spec import JobSpec, SpecError
+    from pointmill.service.spec import JobSpec, SpecError
 
     base = {"catalog": "c.sqlite", "output": "o.zarr", "crs": "EPSG:2154", "products": ["dsm", "dtm", "morphology"]}
     spec = JobSpec.parse(dict(base, morphology={"cell": 50, "directions": [0, 90], "use_classes": False}))

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import zarr
 
-from catalog.db import Catalog
-from catalog.scan import scan
-from service.job import run_serial
-from service.spec import JobSpec, SpecError
-from workers.synthetic import make_scene, sample_points, write_tiles
+from pointmill.catalog.db import Catalog
+from pointmill.catalog.scan import scan
+from pointmill.service.job import run_serial
+from pointmill.service.spec import JobSpec, SpecError
+from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
 
 BOUNDS = (499800.0, 5699700.0, 500100.0, 5700000.0)
 
@@ -83,8 +83,8 @@ def test_exports_from_the_mosaic(runs, tmp_path):
 
     import rasterio
 
-    from service.cli import main
-    from workers.footprints import read_geoparquet
+    from pointmill.service.cli import main
+    from pointmill.workers.footprints import read_geoparquet
 
     _, out = runs
     g = out[100.0]

@@ -6,10 +6,10 @@ import pytest
 from pydantic import ValidationError
 from scipy.spatial import cKDTree
 
-from workers import raster
-from workers.ground import classify_ground, resolve
-from workers.noise import NoiseParams, classify_noise, knn, noise_report
-from workers.synthetic import make_scene, sample_points
+from pointmill.workers import raster
+from pointmill.workers.ground import classify_ground, resolve
+from pointmill.workers.noise import NoiseParams, classify_noise, knn, noise_report
+from pointmill.testing.synthetic import make_scene, sample_points
 
 ORIGIN = (500000.0, 5700000.0)
 
@@ -170,7 +170,7 @@ def _awkward_cloud(n=2500, seed=5):
 def test_knn_and_sor_statistics_are_exact(k):
     """knn and the fused SOR statistics (k <= 8: the register kernel; above: the generic
     one) equal a brute-force search bit for bit, and the mean is numpy's own."""
-    from workers.noise import _knn_mean
+    from pointmill.workers.noise import _knn_mean
 
     x, y, z = _awkward_cloud()
     ref = _brute_knn_d(x, y, z, k, 6.0)
@@ -233,7 +233,7 @@ def _outside_reference(x, y, z, cell, radius, dz, rank, passes):
 def test_low_high_equal_the_plain_definition(rank):
     """The per-cell, incremental low/high kernel flags exactly what counting every window
     cell for every point, pass after pass, flags (clusters at several depths, birds)."""
-    from workers.noise import _outside
+    from pointmill.workers.noise import _outside
 
     rng = np.random.default_rng(3)
     n = 30000
@@ -261,7 +261,7 @@ def test_low_high_equal_the_plain_definition(rank):
 def test_isolated_and_sor_follow_the_knn_distances(min_neighbours):
     """With the isolated test on (k = max(sor_k, isolated_min_neighbours)), both verdicts
     equal those computed from the public knn's (n, k) distances."""
-    from workers.noise import _local_stats
+    from pointmill.workers.noise import _local_stats
 
     _, pts = _scene(size=120.0, density=3.0, seed=6)
     x, y, z = pts["x"] - ORIGIN[0], pts["y"] - ORIGIN[1], pts["z"]

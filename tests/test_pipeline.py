@@ -10,11 +10,11 @@ import pytest
 import zarr
 from scipy import ndimage
 
-from catalog.db import Catalog
-from catalog.scan import scan
-from service.job import run_serial
-from service.spec import JobSpec
-from workers.synthetic import make_scene, sample_points, write_tiles
+from pointmill.catalog.db import Catalog
+from pointmill.catalog.scan import scan
+from pointmill.service.job import run_serial
+from pointmill.service.spec import JobSpec
+from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
 
 # 300 m × 300 m: one 300 m tile, or 3 × 3 tiles of 100 m (origins multiples of both)
 BOUNDS = (499800.0, 5699700.0, 500100.0, 5700000.0)

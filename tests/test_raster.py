@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from workers import raster
+from pointmill.workers import raster
 
 
 @pytest.fixture()

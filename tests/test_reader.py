@@ -4,13 +4,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from catalog.db import Catalog
-from catalog.errors import UnreadableFileError
-from catalog.grid import MosaicLayout, TileGrid
-from catalog.plan import plan_chunks
-from catalog.scan import scan
-from workers.reader import FileCache, read_chunk
-from workers.synthetic import make_scene, sample_points, write_tiles
+from pointmill.catalog.db import Catalog
+from pointmill.catalog.errors import UnreadableFileError
+from pointmill.catalog.grid import MosaicLayout, TileGrid
+from pointmill.catalog.plan import plan_chunks
+from pointmill.catalog.scan import scan
+from pointmill.workers.reader import FileCache, read_chunk
+from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
 
 
 @pytest.fixture()

@@ -6,10 +6,10 @@ import pytest
 import zarr
 from scipy import ndimage
 
-from catalog.db import Catalog
-from catalog.scan import scan
-from service.job import run_serial
-from service.spec import JobSpec
+from pointmill.catalog.db import Catalog
+from pointmill.catalog.scan import scan
+from pointmill.service.job import run_serial
+from pointmill.service.spec import JobSpec
 
 from .conftest import SHARED_DATA
 

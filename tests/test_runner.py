@@ -13,11 +13,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from catalog.errors import UnreadableFileError
-from service import runner as runner_mod
-from service.machine import ChunkState, JobState, RetryPolicy
-from service.runner import ConsoleProgress, Progress, execute_chunk, is_retryable, run_job
-from service.store import MemoryLedger
+from pointmill.catalog.errors import UnreadableFileError
+from pointmill.service import runner as runner_mod
+from pointmill.service.machine import ChunkState, JobState, RetryPolicy
+from pointmill.service.runner import ConsoleProgress, Progress, execute_chunk, is_retryable, run_job
+from pointmill.service.store import MemoryLedger
 
 
 @dataclass(frozen=True)
@@ -308,7 +308,7 @@ def test_a_chunk_that_kills_its_workers_does_not_sink_the_job(tmp_path):
     held is recomputed, the chunk succeeds on a restarted worker, the others are unaffected."""
     from distributed import Client
 
-    from service.runner import make_local_cluster
+    from pointmill.service.runner import make_local_cluster
 
     tasks = tasks_for(6)
     tasks[2] = FakeTask(tasks[2].key, "fpk", 2.0, crash=2)
@@ -325,8 +325,8 @@ def test_a_chunk_that_kills_its_workers_does_not_sink_the_job(tmp_path):
 def test_two_runs_on_one_output_are_refused(client, tmp_path):
     from types import SimpleNamespace
 
-    from service.errors import OutputBusyError
-    from service.lock import output_lock
+    from pointmill.service.errors import OutputBusyError
+    from pointmill.service.lock import output_lock
 
     spec = SimpleNamespace(output=str(tmp_path))
     with output_lock(tmp_path):
@@ -341,8 +341,8 @@ def test_output_lock_dies_with_its_process(tmp_path):
     import subprocess
     import sys
 
-    from service.errors import OutputBusyError
-    from service.lock import output_lock
+    from pointmill.service.errors import OutputBusyError
+    from pointmill.service.lock import output_lock
 
     code = (f"from service.lock import output_lock\nimport os, signal, sys\n"
             f"with output_lock({str(tmp_path)!r}):\n    print('locked', flush=True)\n    sys.stdin.readline()\n")

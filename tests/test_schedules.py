@@ -8,12 +8,12 @@ from datetime import datetime, timezone
 
 import pytest
 
-from service.config import load_settings
-from service.errors import OutputBusyError, ScheduleError
-from service.schedules import Scheduler, ScheduleSpec
-from service.spec import SpecError
-from service.sqlstore import SQLiteStore
-from service.store import MemoryStore
+from pointmill.service.config import load_settings
+from pointmill.service.errors import OutputBusyError, ScheduleError
+from pointmill.service.schedules import Scheduler, ScheduleSpec
+from pointmill.service.spec import SpecError
+from pointmill.service.sqlstore import SQLiteStore
+from pointmill.service.store import MemoryStore
 
 SPEC = {"catalog": "/c.sqlite", "output": "/o.zarr", "crs": "EPSG:25832"}
 

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from service.auth import hash_token
-from service.client import Client, Forbidden, SpecRejected, Unauthorized
+from pointmill.service.auth import hash_token
+from pointmill.service.client import Client, Forbidden, SpecRejected, Unauthorized
 
 pytestmark = pytest.mark.cluster
 
@@ -94,7 +94,7 @@ scopes = ["read"]
 {schedules}
 """)
         self.log = open(root / f"server-{self.port}.log", "w")
-        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--config", str(cfg)],
+        self.proc = subprocess.Popen([sys.executable, "-m", "pointmill.service.cli", "serve", "--config", str(cfg)],
                                      stdout=self.log, stderr=subprocess.STDOUT, start_new_session=True, cwd=root)
         self.url = f"http://127.0.0.1:{self.port}"
         self.client = Client(self.url, TOKEN, timeout=30)
@@ -134,7 +134,7 @@ def cluster():
     """A LocalCluster of 2 worker processes shared by the module (its workers warm up once)."""
     from distributed import Client as DaskClient
 
-    from service.runner import make_local_cluster
+    from pointmill.service.runner import make_local_cluster
 
     c = make_local_cluster(2)
     dc = DaskClient(c)
@@ -146,9 +146,9 @@ def cluster():
 @pytest.fixture(scope="module")
 def scene(tmp_path_factory, cluster):
     """The scene, its catalogue and the reference mosaic made by ``pointmill run``."""
-    from catalog.db import Catalog
-    from catalog.scan import scan
-    from workers.synthetic import write_scene
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
+    from pointmill.testing.synthetic import write_scene
 
     root = tmp_path_factory.mktemp("e2e")
     write_scene(root / "laz", seed=3, bounds=tuple(AREA), density=6, tile=40)
@@ -157,7 +157,7 @@ def scene(tmp_path_factory, cluster):
     spec = job_spec(root / "cat.sqlite", root / "reference.zarr")
     job = root / "reference.toml"
     job.write_text("\n".join(f"{k} = {json.dumps(v)}" for k, v in spec.items()) + "\n")
-    r = subprocess.run([sys.executable, "-m", "service.cli", "run", str(job), "--scheduler", cluster[0], "--quiet"],
+    r = subprocess.run([sys.executable, "-m", "pointmill.service.cli", "run", str(job), "--scheduler", cluster[0], "--quiet"],
                        capture_output=True, text=True, timeout=300, cwd=root)
     assert r.returncode == 0, r.stdout + r.stderr
     ref = mosaic(root / "reference.zarr")
@@ -261,10 +261,10 @@ def _corrupt(path: Path):
 
 
 def test_partial_failure_names_the_file(scene, server):
-    from catalog.db import Catalog
-    from catalog.scan import scan
-    from service.job import prepare_job
-    from service.spec import JobSpec
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
+    from pointmill.service.job import prepare_job
+    from pointmill.service.spec import JobSpec
 
     root, ref = scene
     work = root / "partial"
@@ -346,12 +346,12 @@ def test_sigkill_halfway_then_resume(scene, cluster):
 def test_scheduled_rescan_then_incremental_job(scene, cluster):
     """In process, under a controllable clock: the nightly schedule rescans the catalogue and
     submits an incremental job that recomputes only the tiles around the changed file."""
-    from catalog.db import Catalog
-    from catalog.scan import scan
-    from service.config import load_settings
-    from service.machine import JobState
-    from service.server import Service
-    from workers.synthetic import write_scene
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
+    from pointmill.service.config import load_settings
+    from pointmill.service.machine import JobState
+    from pointmill.service.server import Service
+    from pointmill.testing.synthetic import write_scene
 
     root, ref = scene
     work = root / "sched"
@@ -399,7 +399,7 @@ def _all_keys(layout):
 
 
 def test_cli_submit_wait_jobs_status_cancel(scene, server, monkeypatch, capsys):
-    from service.cli import main
+    from pointmill.service.cli import main
 
     root, ref = scene
     monkeypatch.setenv("POINTMILL_URL", server.url)

@@ -2,7 +2,6 @@
 what only SQLite can show: WAL, surviving a killed process, concurrent writers."""
 from __future__ import annotations
 
-import os
 import signal
 import sqlite3
 import subprocess
@@ -12,10 +11,10 @@ import threading
 
 import pytest
 
-from service.errors import JobNotFoundError, JobStateError, OutputBusyError
-from service.machine import ChunkState, JobState
-from service.sqlstore import SQLiteStore
-from service.store import JobRecord, MemoryStore, normalise_output, open_store
+from pointmill.service.errors import JobNotFoundError, JobStateError, OutputBusyError
+from pointmill.service.machine import ChunkState, JobState
+from pointmill.service.sqlstore import SQLiteStore
+from pointmill.service.store import JobRecord, MemoryStore, normalise_output, open_store
 
 SPEC = {"catalog": "/c.sqlite", "output": "/o.zarr", "crs": "EPSG:25832"}
 
@@ -157,8 +156,8 @@ def test_sqlite_commits_survive_sigkill(tmp_path):
     p = tmp_path / "svc.sqlite"
     code = textwrap.dedent(f"""
         import os, signal, sys
-        from service.sqlstore import SQLiteStore
-        from service.machine import ChunkState
+        from pointmill.service.sqlstore import SQLiteStore
+        from pointmill.service.machine import ChunkState
         s = SQLiteStore({str(p)!r})
         j = s.create_job({{}}, output={str(tmp_path / 'k.zarr')!r})
         s.claim()

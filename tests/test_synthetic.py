@@ -10,8 +10,8 @@ import pytest
 import shapely
 from shapely.geometry import Point, Polygon
 
-from workers import synthetic as syn
-from workers.synthetic import Building, Scene, Tree, make_scene, sample_points, write_scene, write_tiles
+from pointmill.testing import synthetic as syn
+from pointmill.testing.synthetic import Building, Scene, Tree, make_scene, sample_points, write_scene, write_tiles
 
 SMALL = (500000.0, 5700000.0, 500200.0, 5700200.0)
 WIDE = (500000.0, 5700000.0, 500400.0, 5700400.0)

@@ -11,8 +11,8 @@ import numpy as np
 import pyproj
 import pytest
 
-from catalog.errors import CRSError, OptionError
-from catalog.transform import apply_transform, plan_transform, transform_bounds
+from pointmill.catalog.errors import CRSError, OptionError
+from pointmill.catalog.transform import apply_transform, plan_transform, transform_bounds
 
 PROJ_DATA_DEB = Path("/usr/share/proj")  # Debian's proj-data package
 EGM96_GTX = PROJ_DATA_DEB / "egm96_15.gtx"
@@ -69,8 +69,8 @@ def test_egm96_refused_without_grid_in_clean_process():
     code = textwrap.dedent("""
         import pyproj
         pyproj.network.set_network_enabled(False)
-        from catalog.transform import plan_transform
-        from catalog.errors import CRSError
+        from pointmill.catalog.transform import plan_transform
+        from pointmill.catalog.errors import CRSError
         try:
             plan_transform("EPSG:4979", "EPSG:4326+5773")
         except CRSError as e:

@@ -85,7 +85,7 @@ import numba
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from catalog.errors import OptionError
+from pointmill.catalog.errors import OptionError
 
 WIND_CONVENTION = ("meteorological: direction the wind blows from, degrees clockwise from north "
                    "(0 = north wind, 90 = east wind)")

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from catalog.grid import MosaicLayout
+from pointmill.catalog.grid import MosaicLayout
 
 from . import raster
 from .chunk import PointChunk

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from catalog.grid import MosaicLayout
-from catalog.plan import ChunkTask
+from pointmill.catalog.grid import MosaicLayout
+from pointmill.catalog.plan import ChunkTask
 
 from . import raster
 from .chunk import CLASS_GROUND, CLASS_NOISE, PointChunk
@@ -78,8 +78,8 @@ class ChunkProducts:
 
 def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     """Every stage between reading and writing, on an in-memory chunk (pure: no I/O)."""
-    from workers.ground import classify_ground
-    from workers.noise import classify_noise
+    from pointmill.workers.ground import classify_ground
+    from pointmill.workers.noise import classify_noise
 
     t = {}
     win = ctx.window

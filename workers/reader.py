@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import laspy
 import numpy as np
 
-from catalog.errors import UnreadableFileError
-from catalog.plan import ChunkTask, FileRef
+from pointmill.catalog.errors import UnreadableFileError
+from pointmill.catalog.plan import ChunkTask, FileRef
 
 from .chunk import CLASS_HIGH_NOISE, CLASS_NOISE, PointChunk
 
@@ -182,7 +182,7 @@ def _decode_selected(path: str, native_box, whole: bool) -> tuple[_Decoded, int]
 
 def _native_box(ref: FileRef, box, mosaic_crs: str):
     """The buffered box carried into the file's CRS (densified), or ``box`` when the CRS is the same."""
-    from catalog.transform import transform_bounds
+    from pointmill.catalog.transform import transform_bounds
 
     if _same_crs(ref.crs_wkt, mosaic_crs):
         return box
@@ -208,7 +208,7 @@ def read_file_points(ref: FileRef, box, mosaic_crs: str, *, cache: FileCache | N
 
     Returns (decoded points, number of points read from the file, transform plan or None).
     """
-    from catalog.transform import apply_transform, plan_transform
+    from pointmill.catalog.transform import apply_transform, plan_transform
 
     nb = _native_box(ref, box, mosaic_crs)
     fb = ref.bounds

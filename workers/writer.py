@@ -24,7 +24,7 @@ try:  # zarr's own event loop, to batch the writes of a tile (zarr ≥ 3.1.4 has
 except ImportError:  # pragma: no cover
     _zarr_sync = None
 
-from catalog.grid import MosaicLayout
+from pointmill.catalog.grid import MosaicLayout
 
 BASE_LAYERS = {
     "dsm": ("Digital surface model: highest return per cell, small holes filled", "m"),
@@ -91,7 +91,7 @@ def create_mosaic(path: str | Path, layout: MosaicLayout, crs_wkt: str, arrays: 
         g = zarr.open_group(path, mode="r+")
         old = g.attrs.get("pointmill:layout")
         if old != layout_attrs:
-            from catalog.errors import PointmillError
+            from pointmill.catalog.errors import PointmillError
 
             raise PointmillError(f"mosaic {path} exists with another grid ({old} != {layout_attrs}); "
                                  "choose another output or remove it")

@@ -25,7 +25,6 @@ from dataclasses import dataclass
 
 import numba
 import numpy as np
-from scipy import ndimage
 
 SQRT2M1 = math.sqrt(2.0) - 1.0
 

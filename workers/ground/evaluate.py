@@ -80,7 +80,7 @@ def run_ground(x, y, z, method: str, params, *, noise_params=None, classificatio
     n = len(x)
     noise = np.zeros(n, bool)
     if noise_params is not None and getattr(noise_params, "enabled", True):
-        from workers.noise import classify_noise
+        from pointmill.workers.noise import classify_noise
 
         noise = classify_noise(lx, ly, z, noise_params)
     keep = ~noise
@@ -151,7 +151,7 @@ def _filter_file(las, method: str, params, noise_params):
         lx, ly, lz = x[idx], y[idx], z[idx]
         nz = np.zeros(len(idx), bool)
         if noise_params is not None and noise_params.enabled:
-            from workers.noise import classify_noise
+            from pointmill.workers.noise import classify_noise
 
             nz = classify_noise(lx, ly, lz, noise_params)
         keep = np.nonzero(~nz)[0]

@@ -14,7 +14,7 @@ from typing import Any, Callable
 import numpy as np
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-from catalog.errors import OptionError
+from pointmill.catalog.errors import OptionError
 
 
 class GroundParams(BaseModel):
@@ -105,4 +105,4 @@ def _load_builtin():
     import importlib
 
     for mod in ("smrf", "pmf", "csf", "ptin", "existing"):
-        importlib.import_module(f"workers.ground.{mod}")
+        importlib.import_module(f"pointmill.workers.ground.{mod}")

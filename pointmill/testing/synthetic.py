@@ -46,12 +46,10 @@ from typing import Callable
 import numba
 import numpy as np
 
-from .chunk import (
+from pointmill.workers.chunk import (
     CLASS_BUILDING,
     CLASS_GROUND,
-    CLASS_HIGH_VEG,
     CLASS_LOW_VEG,
-    CLASS_MED_VEG,
     CLASS_NOISE,
     CLASS_UNCLASSIFIED,
 )

@@ -1,0 +1,47 @@
+"""The distribution installs one top-level package, ``pointmill``, and nothing else."""
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.mark.slow
+def test_wheel_installs_only_the_pointmill_namespace(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(ROOT)],
+                       capture_output=True, text=True, timeout=600)
+    if r.returncode != 0 and ("Could not find a version" in r.stderr or "No matching distribution" in r.stderr):
+        pytest.skip(f"cannot fetch the build backend: {r.stderr.strip().splitlines()[-1]}")
+    assert r.returncode == 0, r.stderr
+    (wheel,) = tmp_path.glob("pointmill-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith((".dist-info", ".data"))}
+    assert tops == {"pointmill"}, tops
+    for sub in ("catalog", "workers", "service", "testing", "workers/ground"):
+        assert f"pointmill/{sub}/__init__.py" in names, sub
+    entry = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
+    assert "pointmill = pointmill.service.cli:main" in entry
+
+
+def test_public_face():
+    import pointmill
+
+    assert {"Client", "JobSpec", "run", "open_mosaic"} <= set(pointmill.__all__)
+    from pointmill import Client, JobSpec, open_mosaic, run  # noqa: F401
+
+    assert JobSpec.__module__ == "pointmill.service.spec"
+    with pytest.raises(AttributeError):
+        pointmill.no_such_name  # noqa: B018
+
+
+def test_no_top_level_modules_leak():
+    """Nothing imports the mandated folders as top-level packages."""
+    import pointmill.service.cli  # noqa: F401  (imports most of the product)
+
+    leaked = {m for m in sys.modules if m.split(".")[0] in {"catalog", "workers", "service"}}
+    assert not leaked, leaked
