@@ -23,7 +23,9 @@ from .auth import SCOPES, Principal
 from .errors import (AuthError, ClusterError, JobNotFoundError, JobStateError, OutputBusyError, PayloadTooLargeError,
                      ScheduleError, ScopeError)
 from .machine import ChunkState, JobState
+from .export_api import ExportNotFoundError
 from .spec import KNOWN_PRODUCTS, JobSpec, SpecError
+from .tiles import TileError
 
 API_VERSION = "1"
 
@@ -35,6 +37,8 @@ ERROR_STATUS: list[tuple[type[BaseException], int]] = [
     (AuthError, 401),
     (ScopeError, 403),
     (JobNotFoundError, 404),
+    (TileError, 404),
+    (ExportNotFoundError, 404),
     (OutputBusyError, 409),
     (JobStateError, 409),
     (PayloadTooLargeError, 413),
@@ -256,8 +260,29 @@ def health_router(service) -> APIRouter:
     return r
 
 
+def exports_dir(settings) -> str | None:
+    """Where API exports go: ``exports_dir``, else ``<store>.exports`` beside a file store, else
+    None (a temporary folder, made at the first export)."""
+    from pathlib import Path
+
+    if settings.exports_dir:
+        return settings.exports_dir
+    store = settings.store.removeprefix("sqlite:///")
+    if store == ":memory:" or "://" in store:
+        return None
+    return str(Path(store).with_suffix(".exports"))
+
+
 def create_app(service, *, manage: bool = True) -> FastAPI:
-    """The API over ``service``; with ``manage`` the app starts and stops the service with itself."""
+    """The API over ``service``; with ``manage`` the app starts and stops the service with itself.
+
+    Besides the API: the map viewer at ``/viewer/`` and the API docs at ``/docs``, both served
+    from files inside the package (no CDN).
+    """
+    from .export_api import ExportRunner, exports_router
+    from .viewer import Tiles, docs_router, mount_static, viewer_router
+
+    runner = ExportRunner(service, exports_dir(service.settings))
 
     @asynccontextmanager
     async def lifespan(app):
@@ -266,16 +291,24 @@ def create_app(service, *, manage: bool = True) -> FastAPI:
         try:
             yield
         finally:
+            await run_in_threadpool(runner.close)
             if manage:
                 await run_in_threadpool(service.stop)
 
-    app = FastAPI(title="pointmill", version=API_VERSION, lifespan=lifespan,
+    app = FastAPI(title="pointmill", version=API_VERSION, lifespan=lifespan, docs_url=None, redoc_url=None,
                   description="Seam-free DSM, DTM, CHM and urban morphology mosaics from airborne LiDAR, on Dask. "
-                              "Send 'Authorization: Bearer <token>'; scopes: read, submit.")
+                              "Send 'Authorization: Bearer <token>'; scopes: read, submit. "
+                              "The map viewer is at /viewer/.")
+    app.state.tiles = Tiles(service, cache_bytes=service.settings.tile_cache_mb << 20)
+    app.state.exports = runner
     app.add_exception_handler(PointmillError, _pointmill_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.include_router(health_router(service))
     app.include_router(jobs_router(service))
     app.include_router(products_router(service))
+    app.include_router(exports_router(service, runner))
+    app.include_router(viewer_router(service, app.state.tiles))
+    app.include_router(docs_router(app))
+    mount_static(app)
     app.add_middleware(BodyLimit, limit=service.settings.max_request_bytes)
     return app

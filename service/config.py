@@ -59,6 +59,9 @@ class Settings(BaseSettings):
     schedules: list[ScheduleSpec] = Field(default_factory=list, description="cron schedules (config file)")
     misfire_grace: float = Field(60.0, ge=0, description="a run this late (s) is on time; later it was missed")
     log_level: str = Field("info", description="uvicorn log level")
+    exports_dir: str | None = Field(None, description="folder of API exports (default: '<store>.exports' beside "
+                                                      "the store; a temporary folder for an in-memory store)")
+    tile_cache_mb: int = Field(128, ge=0, description="memory for cached map tiles (MiB)")
 
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
@@ -86,7 +89,7 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     def rel(v: str) -> str:
         return v if ("://" in v or v == ":memory:" or Path(v).is_absolute()) else str(base / v)
 
-    for key in ("store", "tokens_file"):
+    for key in ("store", "tokens_file", "exports_dir"):
         if isinstance(data.get(key), str):
             data[key] = rel(data[key])
     for s in data.get("schedules", []) or []:

@@ -1,0 +1,258 @@
+"""Exports through the API: ``POST /exports`` queues an export of a finished job's mosaic, a
+worker thread of the service runs it (never the request's thread), and its files are
+fetched from ``GET /exports/{id}/files/{name}``.
+
+Each export lives in its own folder under the service's ``exports_dir``, with its record
+(``export.json``) beside its files, so records and files outlive a restart; an export that
+was queued or running when the service stopped is recorded as failed, with that reason.
+
+The export itself is :func:`run_export`: the one place that calls the export library.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import threading
+import time
+import uuid
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from pointmill.catalog.errors import OptionError, PointmillError
+
+from .machine import JobState
+
+log = logging.getLogger(__name__)
+
+KINDS = ("cog", "footprints", "umep")
+STATES = ("queued", "running", "succeeded", "failed")
+
+
+class ExportNotFoundError(PointmillError, LookupError):
+    def __init__(self, what: str):
+        super().__init__(what)
+
+
+class ExportRequest(BaseModel):
+    """What to export from the mosaic of job ``job``."""
+
+    model_config = ConfigDict(extra="forbid")
+    job: str = Field(..., description="id of a job that succeeded (or ended partial)")
+    kind: Literal["cog", "footprints", "umep"] = Field(
+        "cog", description="cog: one layer as a Cloud-Optimized GeoTIFF (+ STAC item); footprints: building "
+                           "footprints (GeoParquet); umep: UMEP morphometric tables")
+    layer: str | None = Field(None, description="cog: the layer (dsm, dtm, chm, ...); default dtm")
+    level: int = Field(0, ge=0, description="cog: overview level (0 = full resolution)")
+    bbox: list[float] | None = Field(None, min_length=4, max_length=4,
+                                     description="cog: xmin, ymin, xmax, ymax in the mosaic CRS (default: all)")
+    method: Literal["kanda", "macdonald"] = Field("kanda", description="umep: roughness method")
+    min_area: float = Field(4.0, ge=0, description="footprints: smallest region kept (m²)")
+
+
+@dataclass
+class ExportRecord:
+    id: str
+    job: str
+    kind: str
+    request: dict
+    state: str = "queued"
+    owner: str | None = None
+    created_at: float = 0.0
+    started_at: float | None = None
+    finished_at: float | None = None
+    files: list[dict] = field(default_factory=list)
+    error: str | None = None
+
+    def view(self) -> dict:
+        d = asdict(self)
+        d["files"] = [{**f, "href": f"/exports/{self.id}/files/{f['name']}"} for f in self.files]
+        return d
+
+
+# -- the export library, behind one function ------------------------------------------------------------
+def check_export(mosaic: str, req: ExportRequest) -> None:
+    """Refuse, before queuing, what :func:`run_export` cannot do (naming the field)."""
+    import zarr
+
+    g = zarr.open_group(mosaic, mode="r")
+    if req.kind == "cog":
+        layer = req.layer or "dtm"
+        if layer not in g:
+            raise OptionError("layer", f"the mosaic has no layer {layer!r}")
+        dims = tuple(g[layer].metadata.dimension_names or ())
+        if dims != ("y", "x"):
+            raise OptionError("layer", f"{layer!r} is on the morphology grid; this export library writes "
+                                       "base-grid layers only")
+        if req.level != 0:
+            raise OptionError("level", "this export library writes full resolution only (level 0)")
+        if req.bbox is not None:
+            raise OptionError("bbox", "this export library writes the whole mosaic only")
+    elif req.kind == "footprints" and "building_height" not in g:
+        raise OptionError("kind", "the mosaic has no building_height layer: run the job with 'morphology'")
+    elif req.kind == "umep" and "lambda_p" not in g:
+        raise OptionError("kind", "the mosaic has no morphology layers: run the job with 'morphology'")
+
+
+def run_export(mosaic: str, req: ExportRequest, out_dir: Path) -> list[Path]:
+    """Write the export into ``out_dir``; returns its files, the main one first."""
+    from argparse import Namespace
+
+    from . import cmd_export
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    if req.kind == "cog":
+        layer = req.layer or "dtm"
+        cog = cmd_export.write_cog(mosaic, layer, str(out_dir / f"{layer}.tif"))
+        return [cog, cmd_export.stac_item_for(cog, mosaic, layer)]
+    if req.kind == "footprints":
+        out = out_dir / "footprints.parquet"
+        cmd_export.cmd_footprints(Namespace(mosaic=mosaic, out=str(out), min_area=req.min_area))
+        return [out]
+    if req.kind == "umep":
+        d = out_dir / "umep"
+        cmd_export.cmd_umep(Namespace(mosaic=mosaic, out=str(d), method=req.method))
+        return sorted(d.iterdir())
+    raise OptionError("kind", f"unknown export {req.kind!r}")  # pragma: no cover - the model refuses it
+
+
+# -- the runner -----------------------------------------------------------------------------------------------
+class ExportRunner:
+    def __init__(self, service, root: str | Path | None, *, workers: int = 1, runner=None, checker=None):
+        """``root``: the exports folder (None: a temporary folder, made at the first export)."""
+        self.service = service
+        self._root = Path(root) if root else None
+        self.runner = runner or run_export
+        self.checker = checker or check_export
+        self._pool = ThreadPoolExecutor(max_workers=workers, thread_name_prefix="pointmill-export")
+        self._lock = threading.Lock()
+        self._records: dict[str, ExportRecord] = {}
+        self._load()
+
+    @property
+    def root(self) -> Path:
+        if self._root is None:
+            import tempfile
+
+            self._root = Path(tempfile.mkdtemp(prefix="pointmill-exports-"))
+        return self._root
+
+    def _load(self) -> None:
+        if self._root is None or not self._root.exists():
+            return
+        for p in sorted(self.root.glob("*/export.json")):
+            try:
+                rec = ExportRecord(**json.loads(p.read_text()))
+            except Exception as exc:  # noqa: BLE001 - one bad record must not stop the service
+                log.warning("ignoring export record %s: %s", p, exc)
+                continue
+            if rec.state in ("queued", "running"):
+                rec.state, rec.error, rec.finished_at = "failed", "the service stopped before it finished", time.time()
+                self._save(rec)
+            self._records[rec.id] = rec
+
+    def _save(self, rec: ExportRecord) -> None:
+        d = self.root / rec.id
+        d.mkdir(parents=True, exist_ok=True)
+        tmp = d / "export.json.tmp"
+        tmp.write_text(json.dumps(asdict(rec), indent=2))
+        tmp.replace(d / "export.json")
+
+    def submit(self, req: ExportRequest, owner: str | None = None) -> ExportRecord:
+        job = self.service.store.get_job(req.job)
+        if job.state not in (JobState.SUCCEEDED, JobState.PARTIAL):
+            from .errors import JobStateError
+
+            raise JobStateError(f"job {job.id} is {job.state.value}: only a finished job's mosaic is exported")
+        if not Path(job.output).exists():
+            raise ExportNotFoundError(f"job {job.id}'s mosaic {job.output} is gone")
+        self.checker(job.output, req)
+        rec = ExportRecord(id=time.strftime("%Y%m%d-%H%M%S-", time.gmtime()) + uuid.uuid4().hex[:8], job=job.id,
+                           kind=req.kind, request=req.model_dump(), owner=owner, created_at=time.time())
+        with self._lock:
+            self._records[rec.id] = rec
+            self._save(rec)
+        self._pool.submit(self._run, rec.id, job.output, req)
+        return rec
+
+    def _run(self, export_id: str, mosaic: str, req: ExportRequest) -> None:
+        rec = self._records[export_id]
+        rec.state, rec.started_at = "running", time.time()
+        self._save(rec)
+        files_dir = self.root / export_id / "files"
+        try:
+            paths = self.runner(mosaic, req, files_dir)
+            rec.files = [{"name": str(Path(p).relative_to(files_dir)), "size": Path(p).stat().st_size}
+                         for p in paths]
+            rec.state = "succeeded"
+        except Exception as exc:  # noqa: BLE001 - recorded, shown by GET /exports/{id}
+            log.exception("export %s failed", export_id)
+            rec.state, rec.error = "failed", f"{type(exc).__name__}: {exc}"
+        rec.finished_at = time.time()
+        self._save(rec)
+
+    def get(self, export_id: str) -> ExportRecord:
+        rec = self._records.get(export_id)
+        if rec is None:
+            raise ExportNotFoundError(f"no export {export_id!r}")
+        return rec
+
+    def list(self, limit: int = 100) -> list[ExportRecord]:
+        return sorted(self._records.values(), key=lambda r: r.created_at, reverse=True)[:limit]
+
+    def file(self, export_id: str, name: str | None = None) -> Path:
+        rec = self.get(export_id)
+        if rec.state != "succeeded":
+            from .errors import JobStateError
+
+            raise JobStateError(f"export {export_id} is {rec.state}" + (f": {rec.error}" if rec.error else ""))
+        names = [f["name"] for f in rec.files]
+        if name is None:
+            name = names[0]
+        if name not in names:  # only the files the export wrote: no path ever comes from the request
+            raise ExportNotFoundError(f"export {export_id} has no file {name!r} (it has: {', '.join(names)})")
+        return self.root / export_id / "files" / name
+
+    def close(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=False)
+
+
+def exports_router(service, runner: ExportRunner):
+    from fastapi import APIRouter, Depends, Query
+    from fastapi.responses import FileResponse
+
+    from .api import scope_dependency
+    from .auth import Principal
+
+    r = APIRouter(tags=["exports"])
+    read = scope_dependency(service, "read")
+    submit = scope_dependency(service, "submit")
+
+    @r.post("/exports", status_code=202, summary="Export a finished job's mosaic (runs in the background)",
+            responses={409: {"description": "the job has not finished"},
+                       422: {"description": "an invalid request; the bad field is named"}})
+    def post_export(req: ExportRequest, who: Principal = Depends(submit)):
+        return runner.submit(req, owner=who.name).view()
+
+    @r.get("/exports", summary="Exports, newest first")
+    def list_exports(limit: int = Query(100, ge=1, le=10_000), who: Principal = Depends(read)):
+        return {"exports": [e.view() for e in runner.list(limit)]}
+
+    @r.get("/exports/{export_id}", summary="An export: state, files, error")
+    def get_export(export_id: str, who: Principal = Depends(read)):
+        return runner.get(export_id).view()
+
+    @r.get("/exports/{export_id}/file", summary="The export's main file", response_class=FileResponse)
+    def get_main_file(export_id: str, who: Principal = Depends(read)):
+        p = runner.file(export_id)
+        return FileResponse(p, filename=p.name)
+
+    @r.get("/exports/{export_id}/files/{name:path}", summary="One file of the export", response_class=FileResponse)
+    def get_file(export_id: str, name: str, who: Principal = Depends(read)):
+        p = runner.file(export_id, name)
+        return FileResponse(p, filename=Path(name).name)
+
+    return r
