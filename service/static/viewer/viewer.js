@@ -11,7 +11,7 @@ const $ = (id) => document.getElementById(id);
 
 const state = {
   token: '', jobs: [], job: null, map: null, meta: null, layer: null, direction: null, cmap: null,
-  vmin: null, vmax: null, opacity: 0.85, hillshade: true, lastProgress: null, point: null,
+  vmin: null, vmax: null, customRange: false, opacity: 0.85, hillshade: true, lastProgress: null, point: null,
   tilesLoaded: 0, errors: [], ready: false,
 };
 window.pointmillViewer = state;
@@ -55,14 +55,14 @@ let pollTimer = null;
 
 async function pollJobs() {
   clearTimeout(pollTimer);
-  let delay = 10000;
+  let delay = 3000;  // idle: a job submitted elsewhere shows up within 3 s
   try {
     const data = await api('/jobs?limit=50');
     state.jobs = data.jobs;
     $('auth-status').textContent = state.token ? 'token in use (stored in this browser)' : 'no token';
     $('auth-status').className = 'muted';
     renderJobs();
-    if (state.jobs.some((j) => ACTIVE.has(j.state))) delay = 2000;
+    if (state.jobs.some((j) => ACTIVE.has(j.state))) delay = 1500;
     $('jobs-updated').textContent = 'updated ' + new Date().toLocaleTimeString();
     await followSelectedJob();
     if (!state.job) {
@@ -180,6 +180,7 @@ async function loadMeta(fit) {
     $('layer-section').hidden = false;
     $('job-title').textContent = `${meta.name || meta.job} (${meta.crs})`;
     if (first) fillLayerSelect();
+    else if (!state.customRange) adoptRange();  // chunks landed: the default range may have changed
     if (fit) {
       const [w, s, e, n] = meta.bounds;
       state.map.fitBounds([[w, s], [e, n]], {padding: 30, animate: false});
@@ -220,9 +221,18 @@ function fillLayerSelect() {
   resetStyle();
 }
 
+function adoptRange() {
+  const l = layerMeta();
+  state.vmin = l.vmin ?? null;
+  state.vmax = l.vmax ?? null;
+  $('vmin-input').value = state.vmin === null ? '' : +state.vmin.toPrecision(5);
+  $('vmax-input').value = state.vmax === null ? '' : +state.vmax.toPrecision(5);
+}
+
 function resetStyle() {
   const l = layerMeta();
   state.cmap = l.cmap || null;
+  state.customRange = false;
   state.vmin = l.vmin ?? null;
   state.vmax = l.vmax ?? null;
   state.direction = l.directions ? l.directions[0] : null;
@@ -283,10 +293,9 @@ function removeRaster(id) {
 function applyLayer() {
   const l = layerMeta();
   if (!l) return;
-  const shade = l.hillshade && state.hillshade;
-  if (shade) setRaster('hillshade', tileUrl(`${l.name}_hillshade`, false), 1.0, 'footprint');
-  else removeRaster('hillshade');
   setRaster('product', tileUrl(l.name, true), state.opacity, 'footprint');
+  if (l.hillshade && state.hillshade) setRaster('hillshade', tileUrl(`${l.name}_hillshade`, false), 1.0, 'product');
+  else removeRaster('hillshade');
   $('opacity-value').textContent = `${Math.round(state.opacity * 100)} %`;
   $('layer-description').textContent = l.long_name || '';
   renderLegend(l);
@@ -335,7 +344,8 @@ function renderLegend(l) {
 // -- point query ----------------------------------------------------------------------------------------
 function fmt(v, unit) {
   if (v === null || v === undefined) return 'no data';
-  return (Math.abs(v) >= 100 ? v.toFixed(2) : v.toPrecision(3)) + (unit ? ' ' + unit : '');
+  if (unit === 'm') return v.toFixed(2) + ' m';
+  return (+v.toPrecision(3)).toString() + (unit ? ' ' + unit : '');
 }
 
 async function queryPoint(lngLat) {
@@ -400,7 +410,9 @@ function wire() {
   $('direction-select').addEventListener('change', (e) => { state.direction = +e.target.value; applyLayer(); });
   const range = () => {
     const lo = parseFloat($('vmin-input').value), hi = parseFloat($('vmax-input').value);
-    if (Number.isFinite(lo) && Number.isFinite(hi) && hi > lo) { state.vmin = lo; state.vmax = hi; applyLayer(); }
+    if (Number.isFinite(lo) && Number.isFinite(hi) && hi > lo) {
+      state.vmin = lo; state.vmax = hi; state.customRange = true; applyLayer();
+    }
   };
   $('vmin-input').addEventListener('change', range);
   $('vmax-input').addEventListener('change', range);
