@@ -67,10 +67,13 @@ def write_cog(mosaic: str, layer: str, out: str) -> Path:
 
     from pointmill.catalog.errors import PointmillError
 
+    from pointmill.workers.mosaic import Mosaic
+
     g = _group(mosaic)
-    if layer not in g or tuple(g[layer].metadata.dimension_names or ()) != ("y", "x"):
+    m = Mosaic.open(mosaic)
+    if layer not in m.layers or m.layers[layer].grid != "base":
         raise PointmillError(f"{mosaic} has no base-grid layer {layer!r}")
-    arr = np.asarray(g[layer][:])
+    arr = m.read(layer, masked=False).data
     a, b, c, d, e, f = g.attrs["spatial:transform"]
     nodata = float("nan") if arr.dtype.kind == "f" else int(g[layer].fill_value)
     profile = dict(driver="GTiff", width=arr.shape[1], height=arr.shape[0], count=1, dtype=arr.dtype.name,
@@ -156,11 +159,11 @@ def cmd_umep(args) -> int:
     from pointmill.catalog.errors import PointmillError
 
     g = _group(args.mosaic)
-    if "lambda_p" not in g:
+    if "morphology" not in g:
         raise PointmillError(f"{args.mosaic} has no morphology layers: run the job with 'morphology' in products")
     spec = g.attrs["pointmill:spec"]
     params = MorphologyParams(**spec.get("morphology", {}))
-    result = {k: np.asarray(g[k][:], np.float64) for k in MORPH_LAYERS if k in g}
+    result = {k: np.asarray(g["morphology"][k][:], np.float64) for k in MORPH_LAYERS if k in g["morphology"]}
     lp = result["lambda_p"]
     rows, cols = np.nonzero(np.isfinite(lp))
     cells = list(zip(rows.tolist(), cols.tolist()))

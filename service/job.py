@@ -35,6 +35,19 @@ class PreparedJob:
     def tasks(self) -> Iterator[ChunkTask]:
         return self.plan.tasks()
 
+    def finish(self, client=None) -> dict:
+        """After the chunk stream: rebuild the overview chunks above this job's tiles (Dask tasks with
+        ``client``, else here). Returns what was rebuilt, for the report."""
+        from pointmill.workers.overviews import update_overviews
+        from pointmill.workers.store import open_store
+
+        store = open_store(self.spec.output)
+        if not store.exists():
+            return {"chunks": 0, "skipped": f"no mosaic at {store}"}
+        L = self.layout
+        rc = [(L.tj1 - tj, ti - L.ti0) for ti, tj in self.plan.tile_keys()]
+        return update_overviews(store, rc, client=client)
+
 
 def _area_bbox_and_tiles(spec: JobSpec, catalog: Catalog, grid: TileGrid):
     if spec.area is None:
@@ -151,7 +164,7 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
 
     from pointmill.catalog.transform import plan_transform
     from pointmill.workers.pipeline import JobContext
-    from pointmill.workers.writer import create_mosaic, mosaic_arrays
+    from pointmill.workers.writer import create_mosaic, mosaic_arrays, read_attrs
 
     grid = TileGrid(spec.tile, spec.cell)
     try:
@@ -206,6 +219,23 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         catalog.close()
 
     ground_params = spec.ground.params()
+    mosaic_id = ""
+    if create_output:
+        extra_arrays, grids, extra_attrs = [], [], {}
+        if "morphology" in spec.products:
+            from pointmill.workers.morphology_stage import morphology_arrays
+
+            extra_arrays, mgrid, extra_attrs = morphology_arrays(layout, spec.morphology_params())
+            grids = [mgrid]
+        mosaic_id = create_mosaic(spec.output, layout, crs_wkt, mosaic_arrays(layout, spec.products, extra_arrays),
+                                  grids=grids, zarr_format=spec.zarr_format,
+                                  attrs={"pointmill:spec": spec.model_dump(mode="json"), "pointmill:buffer": buffer,
+                                         **extra_attrs})
+    else:
+        try:
+            mosaic_id = str(read_attrs(spec.output).get("pointmill:mosaic_id", ""))
+        except Exception:  # noqa: BLE001 - no mosaic yet (planning only)
+            mosaic_id = ""
     ctx = JobContext(
         output=spec.output, layout=layout, crs_wkt=crs_wkt, products=tuple(spec.products), buffer=buffer,
         ground_method=spec.ground.method, ground_params=ground_params, noise_params=spec.noise_params(),
@@ -214,17 +244,8 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         morphology_params=spec.morphology_params() if "morphology" in spec.products else None,
         grid_dir=spec.grid_dir,
         helmert=tuple((src, h) for src in transforms if (h := spec.helmert_for(src)) is not None),
+        mosaic_id=mosaic_id,
     )
-    if create_output:
-        extra_arrays, extra_coords, extra_attrs = [], {}, {}
-        if "morphology" in spec.products:
-            from pointmill.workers.morphology_stage import morphology_arrays
-
-            extra_arrays, extra_coords, extra_attrs = morphology_arrays(layout, ctx.morphology_params)
-        create_mosaic(spec.output, layout, crs_wkt, mosaic_arrays(layout, spec.products, extra_arrays),
-                      extra_coords=extra_coords,
-                      attrs={"pointmill:spec": spec.model_dump(mode="json"), "pointmill:buffer": buffer,
-                             **extra_attrs})
     extras = {
         "layout": {"tiles": [layout.ti0, layout.tj0, layout.ti1, layout.tj1], "shape": list(layout.shape),
                    "bounds": list(layout.bounds)},
@@ -257,4 +278,6 @@ def run_serial(spec: JobSpec, *, only_tiles: set[tuple[int, int]] | None = None)
     from pointmill.workers.pipeline import run_chunk
 
     prepared = prepare_job(spec, only_tiles=only_tiles)
-    return [run_chunk(task, prepared.context) for task in prepared.tasks()]
+    results = [run_chunk(task, prepared.context) for task in prepared.tasks()]
+    prepared.finish()
+    return results

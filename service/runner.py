@@ -506,4 +506,12 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
                 except Exception:  # noqa: BLE001 - the cluster may be gone; the state is decided anyway
                     log.exception("while aborting")
                     drv.final = FinishJob(JobState.FAILED, f"{type(exc).__name__}: {exc}")
-        return drv.report()
+        report = drv.report()
+        finish = getattr(prepared, "finish", None)  # the mosaic's overviews, after every tile is written
+        if finish is not None and report.state in (JobState.SUCCEEDED, JobState.PARTIAL):
+            try:
+                report.extras["overviews"] = finish(client)
+            except Exception as exc:  # noqa: BLE001 - the tiles are written; the job fails naming the step
+                log.exception("overviews failed")
+                report.state, report.error = JobState.FAILED, f"overviews: {type(exc).__name__}: {exc}"
+        return report

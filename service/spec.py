@@ -116,6 +116,8 @@ class JobSpec(_Strict):
     name: str | None = None
     catalog: str = Field(..., description="path of the catalogue (SQLite)")
     output: str = Field(..., description="path of the Zarr mosaic to write")
+    zarr_format: Literal[2, 3] = Field(2, description=(
+        "Zarr format of a new mosaic: 2 opens in GDAL >= 3.4 (QGIS) and xarray; 3 needs GDAL >= 3.11"))
     crs: str = Field(..., description="mosaic CRS, e.g. EPSG:2154; must be projected, in metres")
     area: list[float] | dict | None = Field(
         None, description="[xmin, ymin, xmax, ymax] in the mosaic CRS, or a GeoJSON Polygon; default: the catalogue's extent")

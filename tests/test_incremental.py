@@ -63,12 +63,21 @@ def _tiles_meeting(extents, area) -> set[tuple[int, int]]:
 
 
 def _mosaic(path) -> dict[str, np.ndarray]:
+    """Every layer at every level: an incremental job must leave the overviews equal to a full rebuild."""
+    from pointmill.workers.mosaic import Mosaic
+
     g = zarr.open_group(str(path), mode="r")
-    return {k: np.asarray(g[k][...]) for k in LAYERS}
+    out = {k: np.asarray(g[k][...]) for k in LAYERS}
+    m = Mosaic.open(path)
+    for k in LAYERS:
+        for lv in m.levels(k)[1:]:
+            out[f"{k}@{lv.level}"] = m.read(k, lv.level, masked=False).data
+    return out
 
 
 def _assert_equal(a: dict, b: dict):
-    for k in LAYERS:
+    assert a.keys() == b.keys()
+    for k in a:
         assert a[k].shape == b[k].shape, k
         assert np.array_equal(a[k], b[k], equal_nan=True), \
             f"{k}: {int((~((a[k] == b[k]) | (np.isnan(a[k]) & np.isnan(b[k])))).sum())} cells differ"
@@ -147,6 +156,7 @@ def test_two_changed_one_added_recomputes_exactly_the_affected_chunks(tmp_path, 
     assert sorted(r.key for r in results) == expected_keys
     got = _mosaic(out)
     assert not np.array_equal(got["dsm"], before["dsm"], equal_nan=True)  # the update did change cells
+    assert "dsm@2" in got and not np.array_equal(got["dsm@2"], before["dsm@2"], equal_nan=True)  # and overviews
 
     # a full rebuild from scratch on the new files: a new catalogue, a new mosaic
     db2 = tmp_path / "fresh.sqlite"

@@ -34,22 +34,27 @@ def runs(tmp_path_factory):
     return scene, out
 
 
+def _layer(g, name):
+    """A layer of the mosaic: base-grid layers at the root, coarse ones in the morphology group."""
+    return g[name] if name in g else g["morphology"][name]
+
+
 def test_morphology_layers_seam_free_one_vs_nine_chunks(runs):
     _, out = runs
     a, b = out[300.0], out[100.0]
     for name in ("lambda_p", "lambda_f", "zh_mean", "zh_max", "zh_std", "wall_area_index", "z0_kanda",
                  "zd_macdonald", "building_mask", "vegetation_mask"):
-        x, y = np.asarray(a[name][:]), np.asarray(b[name][:])
+        x, y = np.asarray(_layer(a, name)[:]), np.asarray(_layer(b, name)[:])
         assert x.shape == y.shape
         np.testing.assert_array_equal(x, y, err_msg=name)
-    assert a["lambda_f"].shape == (8, 6, 6)
+    assert _layer(a, "lambda_f").shape == (8, 6, 6)
 
 
 def test_morphology_matches_the_scene(runs):
     scene, out = runs
     g = out[100.0]
-    lp = np.asarray(g["lambda_p"][:], np.float64)
-    xm, ym = np.asarray(g["xm"][:]), np.asarray(g["ym"][:])
+    lp = np.asarray(_layer(g, "lambda_p")[:], np.float64)
+    xm, ym = np.asarray(g["morphology"]["x"][:]), np.asarray(g["morphology"]["y"][:])
     # true λp per 50 m cell from the scene's footprints on a 0.25 m lattice
     off = (np.arange(200) + 0.5) * 0.25 - 25.0
     true = np.zeros_like(lp)
@@ -67,8 +72,8 @@ def test_morphology_matches_the_scene(runs):
     assert g.attrs["pointmill:morphology"]["wind_direction_convention"]
     import xarray as xr
 
-    ds = xr.open_zarr(g.store.root if hasattr(g.store, "root") else str(g.store))
-    assert ds.lambda_f.dims == ("direction", "ym", "xm") and list(ds.direction.values[:2]) == [0.0, 45.0]
+    ds = xr.open_zarr(g.store.root if hasattr(g.store, "root") else str(g.store), group="morphology")
+    assert ds.lambda_f.dims == ("direction", "y", "x") and list(ds.direction.values[:2]) == [0.0, 45.0]
 
 
 def test_morphology_cell_must_divide_the_tile():

@@ -22,7 +22,7 @@ from pointmill.catalog.grid import MosaicLayout
 
 from . import raster
 from .chunk import PointChunk
-from .writer import ArraySpec
+from .writer import ArraySpec, GridSpec
 
 # layers on the morphology grid (2-D unless listed in PER_DIRECTION)
 MORPH_LAYERS = {
@@ -51,8 +51,23 @@ BASE_MASKS = {
 }
 
 
+# overview reduction of each layer (workers.overviews): area fractions and indices average,
+# heights are weighted by the area they describe, maxima stay maxima
+REDUCTIONS = {
+    "lambda_p": "mean", "lambda_f": "mean", "lambda_f_mean": "mean",
+    "zh_mean": "weighted_mean:lambda_p", "zh_max": "max", "zh_std": "pooled_std:lambda_p:zh_mean",
+    "wall_area_index": "mean", "veg_fraction": "mean", "veg_height_mean": "weighted_mean:veg_fraction",
+    "nodata_fraction": "mean",
+    "building_height": "max", "building_mask": "mode", "vegetation_mask": "mode",
+}  # zd_*, z0_*: mean of the children (for display; not recomputed from the coarser λ)
+
+
 def morphology_arrays(layout: MosaicLayout, params):
-    """Array specs, extra coordinates and attributes of the morphology layers of a mosaic."""
+    """Array specs, the morphology grid and the attributes of the morphology layers of a mosaic.
+
+    The coarse layers live on their own grid (the mosaic's ``morphology`` group, dims
+    (direction,) y, x), the base-grid masks beside the DSM.
+    """
     from .morphology import attributes, directions
 
     params.check_grid(layout.grid.tile, layout.grid.cell)
@@ -60,31 +75,29 @@ def morphology_arrays(layout: MosaicLayout, params):
     m = int(round(layout.grid.tile / params.cell))
     dirs = directions(params)
     arrays = []
-    common = {"grid_mapping": "spatial_ref_m", "coordinates": "spatial_ref_m"}
     for name, desc in MORPH_LAYERS.items():
+        red = REDUCTIONS.get(name, "mean")
+        units = "m" if desc.endswith("(m)") else "1"
         if name in PER_DIRECTION:
-            arrays.append(ArraySpec(name, ("direction", "ym", "xm"), "float32", np.nan, (len(dirs), m, m),
-                                    {"long_name": desc, **common}))
+            arrays.append(ArraySpec(name, ("direction", "y", "x"), "float32", np.nan, (len(dirs), m, m),
+                                    {"long_name": desc, "units": units}, grid="morphology", reduction=red))
         else:
-            arrays.append(ArraySpec(name, ("ym", "xm"), "float32", np.nan, (m, m), {"long_name": desc, **common}))
+            arrays.append(ArraySpec(name, ("y", "x"), "float32", np.nan, (m, m), {"long_name": desc, "units": units},
+                                    grid="morphology", reduction=red))
     for name, (dtype, fill, desc) in BASE_MASKS.items():
-        arrays.append(ArraySpec(name, ("y", "x"), dtype, fill, (n, n),
-                                {"long_name": desc, "grid_mapping": "spatial_ref", "coordinates": "spatial_ref"}))
-    xmin, ymin, xmax, ymax = layout.bounds
+        extra = {"flag_values": [0, 1], "flag_meanings": "no yes"} if dtype == "uint8" else {"units": "m"}
+        arrays.append(ArraySpec(name, ("y", "x"), dtype, fill, (n, n), {"long_name": desc, **extra},
+                                reduction=REDUCTIONS[name]))
     c = params.cell
-    xm = xmin + (np.arange(int(round((xmax - xmin) / c))) + 0.5) * c
-    ym = ymax - (np.arange(int(round((ymax - ymin) / c))) + 0.5) * c
-    coords = {
-        "xm": (("xm",), xm, {"standard_name": "projection_x_coordinate", "units": "m", "axis": "X",
-                              "long_name": f"x of {c:g} m morphology cell centres"}),
-        "ym": (("ym",), ym, {"standard_name": "projection_y_coordinate", "units": "m", "axis": "Y",
-                              "long_name": f"y of {c:g} m morphology cell centres"}),
-        "direction": (("direction",), dirs, {"units": "degree", "long_name":
-                                             "wind direction: where the wind comes from, clockwise from north"}),
-    }
-    attrs = {"pointmill:morphology": attributes(params),
+    xmin, ymin, xmax, ymax = layout.bounds
+    morph_attrs = attributes(params)
+    grid = GridSpec("morphology", c, m, extra_coords={
+        "direction": (dirs, {"units": "degree", "long_name":
+                             "wind direction: where the wind comes from, clockwise from north"})},
+        attrs={"pointmill:morphology": morph_attrs})
+    attrs = {"pointmill:morphology": morph_attrs,
              "pointmill:morphology_transform": [c, 0.0, xmin, 0.0, -c, ymax]}
-    return arrays, coords, attrs
+    return arrays, grid, attrs
 
 
 def morphology_layers(chunk: PointChunk, layers: dict[str, np.ndarray], ctx) -> dict[str, np.ndarray]:

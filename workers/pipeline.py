@@ -47,6 +47,7 @@ class JobContext:
     morphology_params: Any = None
     grid_dir: str | None = None
     helmert: tuple = ()  # ((source CRS WKT, Helmert parameters), ...)
+    mosaic_id: str = ""  # pointmill:mosaic_id of the mosaic this context writes (from create_mosaic)
 
     @property
     def window(self) -> raster.RasterWindow:
@@ -159,7 +160,20 @@ def crop_tile(ctx: JobContext, layers: dict[str, np.ndarray]) -> dict[str, np.nd
     return out
 
 
-_writers: dict[str, MosaicWriter] = {}
+_writers: dict[tuple, MosaicWriter] = {}  # per process: (output, mosaic id, layout) -> writer
+_MAX_WRITERS = 8
+
+
+def _writer(ctx: JobContext) -> MosaicWriter:
+    """This process's writer for ``ctx``'s mosaic. Keyed by the mosaic's id and layout too, so that a
+    long-lived worker never writes through a writer opened on an earlier mosaic at the same path."""
+    key = (ctx.output, ctx.mosaic_id, ctx.layout)
+    w = _writers.get(key)
+    if w is None:
+        if len(_writers) >= _MAX_WRITERS:
+            _writers.pop(next(iter(_writers)))
+        w = _writers[key] = MosaicWriter(ctx.output, ctx.layout, ctx.mosaic_id or None)
+    return w
 
 
 def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
@@ -176,10 +190,7 @@ def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
         layers, timings = _empty_layers(ctx), {}
     tic = time.perf_counter()
     tiles = crop_tile(ctx, layers)
-    writer = _writers.get(ctx.output)
-    if writer is None:
-        writer = _writers[ctx.output] = MosaicWriter(ctx.output, ctx.layout)
-    writer.write_tile(task.ti, task.tj, tiles)
+    _writer(ctx).write_tile(task.ti, task.tj, tiles)
     timings["write"] = time.perf_counter() - tic
     timings["read"] = t_read
     return ChunkResult(

@@ -1,20 +1,31 @@
-"""The Zarr mosaic: the second of the two ends where pointmill does I/O.
+"""The Zarr mosaic: its layout, its creation, and the tile writes of the chunk tasks.
 
-One Zarr v3 group per job output. Every raster array is chunked one tile per Zarr chunk,
-so each chunk task writes exactly one Zarr chunk per array: writers never overlap and no
-lock is needed; writing a tile again overwrites it whole (idempotent).
+Layout (one grid per group, each with its own single grid mapping; overview levels below it)::
 
-The group opens with ``xarray.open_zarr`` (1-D ``x``/``y`` coordinates of cell centres,
-``dimension_names`` on every array) and rioxarray (a ``spatial_ref`` variable with the
-CRS as WKT and a GDAL GeoTransform, referenced by each array's ``grid_mapping``). It also
-carries GeoZarr-style ``proj:`` and ``spatial:`` attributes.
+    city.zarr/                   base grid: dsm dtm chm dtm_filled building_* ; x y spatial_ref
+    city.zarr/overviews/1/       the same layers at 2 × the cell, then overviews/2 (4 ×) ...
+    city.zarr/morphology/        coarse morphology grid: lambda_p lambda_f(direction, y, x) ... ; x y direction spatial_ref
+    city.zarr/morphology/overviews/1/ ...
+
+Every raster array is chunked one tile per Zarr chunk (on every grid and level), so each
+chunk task writes exactly one Zarr chunk per base array: writers never overlap and no lock is
+needed; writing a tile again overwrites it whole (idempotent).
+
+The default encoding is **Zarr v2** (zstd), which GDAL ≥ 3.4 (Debian's 3.6, QGIS 3.22), the
+GDAL in the rasterio wheels and xarray all read; zarr-python's Zarr v3 needs GDAL ≥ 3.11
+(``zarr_format=3`` writes it). Each array carries what each reader needs: ``_ARRAY_DIMENSIONS``
+(v2) or ``dimension_names`` (v3) and the Zarr ``fill_value`` (xarray's ``_FillValue``, GDAL's
+nodata); GDAL's ``_CRS``; CF ``grid_mapping`` → a ``spatial_ref`` variable with ``crs_wkt`` and
+a GDAL ``GeoTransform`` (rioxarray). Groups carry GeoZarr-style ``proj:`` / ``spatial:``
+attributes and a ``multiscales`` layout of their levels. The root's ``pointmill:arrays`` and
+``pointmill:grids`` say where every layer and level is (:mod:`workers.mosaic` reads them).
 """
 from __future__ import annotations
 
 import asyncio
 import json
+import uuid
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import numpy as np
 import zarr
@@ -24,14 +35,22 @@ try:  # zarr's own event loop, to batch the writes of a tile (zarr ≥ 3.1.4 has
 except ImportError:  # pragma: no cover
     _zarr_sync = None
 
+from pointmill.catalog.errors import PointmillError
 from pointmill.catalog.grid import MosaicLayout
 
+from .overviews import level_shapes, parse_reduction
+from .store import MosaicStore, open_store
+
 BASE_LAYERS = {
-    "dsm": ("Digital surface model: highest return per cell, small holes filled", "m"),
-    "dtm": ("Digital terrain model: linear TIN of the ground points", "m"),
-    "chm": ("Canopy height model: DSM - DTM, clamped at 0", "m"),
+    "dsm": ("Digital surface model: highest return per cell, small holes filled", "m", "max"),
+    "dtm": ("Digital terrain model: linear TIN of the ground points", "m", "mean"),
+    "chm": ("Canopy height model: DSM - DTM, clamped at 0", "m", "max"),
 }
 DTM_FILLED = "dtm_filled"
+ZARR_FORMATS = (2, 3)
+DEFAULT_ZARR_FORMAT = 2
+GRID_GROUPS = {"base": "", "morphology": "morphology"}
+FORMAT_VERSION = 2  # of the pointmill layout (1: flat Zarr v3 group, before overviews)
 
 
 @dataclass(frozen=True)
@@ -42,6 +61,19 @@ class ArraySpec:
     fill: float | int
     chunk_per_tile: tuple[int, ...]
     attrs: dict = field(default_factory=dict)
+    grid: str = "base"
+    reduction: str = "mean"  # overview reduction (workers.overviews)
+
+
+@dataclass(frozen=True)
+class GridSpec:
+    """A grid of the mosaic other than the base grid: its cell and the coordinates of extra dims."""
+
+    name: str
+    cell: float
+    chunk: int  # cells per chunk side (one tile)
+    extra_coords: dict = field(default_factory=dict)  # dim -> (values, attrs)
+    attrs: dict = field(default_factory=dict)
 
 
 def _crs_attrs(crs_wkt: str) -> dict:
@@ -50,7 +82,10 @@ def _crs_attrs(crs_wkt: str) -> dict:
     crs = CRS.from_user_input(crs_wkt)
     wkt2 = crs.to_wkt("WKT2_2019")
     epsg = crs.to_epsg()
-    return {"wkt2": wkt2, "epsg": epsg, "cf": crs.to_cf()}
+    gdal = {"wkt": wkt2}
+    if epsg is not None:
+        gdal["url"] = f"http://www.opengis.net/def/crs/EPSG/0/{epsg}"
+    return {"wkt2": wkt2, "epsg": epsg, "cf": crs.to_cf(), "gdal": gdal}
 
 
 def mosaic_arrays(layout: MosaicLayout, products, extra: list[ArraySpec] | None = None) -> list[ArraySpec]:
@@ -58,122 +93,283 @@ def mosaic_arrays(layout: MosaicLayout, products, extra: list[ArraySpec] | None 
     out = []
     for p in products:
         if p in BASE_LAYERS:
-            desc, units = BASE_LAYERS[p]
-            out.append(ArraySpec(p, ("y", "x"), "float32", np.nan, (n, n),
-                                 {"long_name": desc, "units": units, "grid_mapping": "spatial_ref", "coordinates": "spatial_ref"}))
+            desc, units, red = BASE_LAYERS[p]
+            out.append(ArraySpec(p, ("y", "x"), "float32", np.nan, (n, n), {"long_name": desc, "units": units},
+                                 reduction=red))
     if "dtm" in products:
         out.append(ArraySpec(DTM_FILLED, ("y", "x"), "uint8", 255, (n, n), {
             "long_name": "1 where the DTM value was filled (no ground nearby: outside the TIN or past max_edge), "
                          "0 where interpolated in the TIN, 255 where no data",
-            "flag_values": [0, 1], "flag_meanings": "interpolated filled", "grid_mapping": "spatial_ref",
-            "coordinates": "spatial_ref"}))
+            "flag_values": [0, 1], "flag_meanings": "interpolated filled"}, reduction="mode"))
     out.extend(extra or [])
     return out
 
 
-def create_mosaic(path: str | Path, layout: MosaicLayout, crs_wkt: str, arrays: list[ArraySpec], *,
-                  extra_coords: dict[str, tuple[tuple[str, ...], np.ndarray, dict]] | None = None,
-                  attrs: dict | None = None, overwrite: bool = False) -> None:
-    """Create (or, unless ``overwrite``, open and check) the mosaic group with every array empty.
+def _compressor(fmt: int):
+    if fmt == 2:
+        import numcodecs
+
+        return numcodecs.Zstd(level=3)
+    from zarr.codecs import ZstdCodec
+
+    return ZstdCodec(level=3)
+
+
+def _v3_fill_attr(fill, dtype):
+    """xarray's own encoding of ``_FillValue`` in Zarr v3 attributes (v3 fill_value is not a mask to it)."""
+    from xarray.backends.zarr import FillValueCoder
+
+    return FillValueCoder.encode(fill, np.dtype(dtype))
+
+
+def _new_array(g, name, *, data=None, shape=None, chunks, dtype, fill, dims, attrs, fmt):
+    attrs = dict(attrs)
+    kw = {"compressors": _compressor(fmt)}
+    if fmt == 2:
+        attrs["_ARRAY_DIMENSIONS"] = list(dims)
+    else:
+        kw["dimension_names"] = list(dims)
+        if fill is not None:
+            attrs["_FillValue"] = _v3_fill_attr(fill, dtype)
+    if data is not None:
+        data = np.asarray(data)
+        a = g.create_array(name, shape=data.shape, chunks=chunks or data.shape, dtype=data.dtype,
+                           fill_value=fill, attributes=attrs, **kw)
+        a[...] = data
+        return a
+    if chunks:
+        kw["chunks"] = chunks
+    return g.create_array(name, shape=shape, dtype=dtype, fill_value=fill, attributes=attrs, **kw)
+
+
+def _level_geometry(bounds, cell: float, chunk: int) -> list[dict]:
+    xmin, ymin, xmax, ymax = bounds
+    shape0 = (int(round((ymax - ymin) / cell)), int(round((xmax - xmin) / cell)))
+    out = []
+    for k, shape in enumerate(level_shapes(shape0, chunk)):
+        c = cell * 2 ** k
+        out.append({"level": k, "cell": c, "shape": list(shape),
+                    "transform": [c, 0.0, xmin, 0.0, -c, ymax],
+                    "bbox": [xmin, ymax - shape[0] * c, xmin + shape[1] * c, ymax]})
+    return out
+
+
+def _write_grid_group(g, grid: str, levels: list[dict], crs: dict, extra_coords: dict, fmt: int,
+                      group_attrs: dict) -> None:
+    """Create the level groups of one grid with their coordinates, spatial_ref and attributes."""
+    base_path = GRID_GROUPS[grid]
+    layout_entries = []
+    for lev in levels:
+        k = lev["level"]
+        path = lev["path"]
+        sub = g if path == "" else g.require_group(path)
+        c = lev["cell"]
+        h, w = lev["shape"]
+        xmin, _, _, ymax = lev["bbox"]
+        gt = " ".join(repr(v) for v in (xmin, c, 0.0, ymax, 0.0, -c))
+        sub.attrs.update({
+            "proj:wkt2": crs["wkt2"], "proj:epsg": crs["epsg"],
+            "proj:code": f"EPSG:{crs['epsg']}" if crs["epsg"] else None,
+            "spatial:dimensions": ["y", "x"], "spatial:transform": lev["transform"], "spatial:bbox": lev["bbox"],
+            "spatial:shape": [h, w], "spatial:registration": "pixel",
+            "crs_wkt": crs["wkt2"], "GeoTransform": gt,
+            **({"pointmill:grid": grid, "pointmill:level": k} if k or grid != "base" else {}),
+            **(group_attrs if k == 0 and grid != "base" else {}),
+        })
+        xs = xmin + (np.arange(w) + 0.5) * c
+        ys = ymax - (np.arange(h) + 0.5) * c
+        _new_array(sub, "x", data=xs, chunks=None, dtype="float64", fill=None, dims=["x"], fmt=fmt,
+                   attrs={"standard_name": "projection_x_coordinate", "long_name": f"x of {c:g} m cell centres",
+                          "units": "m", "axis": "X"})
+        _new_array(sub, "y", data=ys, chunks=None, dtype="float64", fill=None, dims=["y"], fmt=fmt,
+                   attrs={"standard_name": "projection_y_coordinate", "long_name": f"y of {c:g} m cell centres",
+                          "units": "m", "axis": "Y"})
+        for name, (values, a) in (extra_coords or {}).items():
+            _new_array(sub, name, data=np.asarray(values), chunks=None, dtype=None, fill=None, dims=[name],
+                       attrs=a, fmt=fmt)
+        sr = _new_array(sub, "spatial_ref", shape=(), chunks=None, dtype="int64", fill=None, dims=[], fmt=fmt,
+                        attrs={**crs["cf"], "crs_wkt": crs["wkt2"], "spatial_ref": crs["wkt2"], "GeoTransform": gt})
+        sr[...] = 0
+        rel = path[len(base_path):].strip("/") if base_path else path
+        entry = {"asset": rel or ".", "spatial:transform": lev["transform"], "spatial:shape": [h, w],
+                 "cell": c}
+        if k:
+            prev = levels[k - 1]["path"]
+            entry["derived_from"] = (prev[len(base_path):].strip("/") if base_path else prev) or "."
+            entry["transform"] = {"scale": [2.0, 2.0], "translation": [0.0, 0.0]}
+        layout_entries.append(entry)
+    top = g if base_path == "" else g[base_path]
+    top.attrs["multiscales"] = {
+        "layout": layout_entries,
+        "pointmill:note": "level 0 is this group; the reduction of each layer is its 'resampling_method'",
+    }
+
+
+def create_mosaic(path, layout: MosaicLayout, crs_wkt: str, arrays: list[ArraySpec], *,
+                  grids: list[GridSpec] | None = None, attrs: dict | None = None, overwrite: bool = False,
+                  zarr_format: int = DEFAULT_ZARR_FORMAT, storage_options: dict | None = None) -> str:
+    """Create (or, unless ``overwrite``, open and check) the mosaic with every array empty; returns its id.
 
     Re-opening an existing mosaic with the same layout keeps its tiles: that is what lets
-    resume and incremental runs write only some tiles.
+    resume and incremental runs write only some tiles. The mosaic id (``pointmill:mosaic_id``)
+    is new whenever the mosaic is created, so that workers never write into a re-created
+    mosaic through a writer opened on the old one.
     """
-    path = str(path)
-    crs = _crs_attrs(crs_wkt)
-    gt = layout.geotransform
-    xmin, ymin, xmax, ymax = layout.bounds
+    store = open_store(path, storage_options)
+    if zarr_format not in ZARR_FORMATS:
+        raise PointmillError(f"zarr_format {zarr_format!r}: choose 2 (GDAL ≥ 3.4, the default) or 3 (GDAL ≥ 3.11)")
     layout_attrs = {
         "tile": layout.grid.tile, "cell": layout.grid.cell,
         "tiles": [layout.ti0, layout.tj0, layout.ti1, layout.tj1],
     }
-    if Path(path).exists() and not overwrite:
-        g = zarr.open_group(path, mode="r+")
+    grids = list(grids or [])
+    n = layout.grid.cells_per_tile
+    all_grids = [GridSpec("base", layout.grid.cell, n)] + grids
+    by_grid = {gs.name: gs for gs in all_grids}
+    for a in arrays:
+        if a.grid not in by_grid:
+            raise PointmillError(f"array {a.name}: unknown grid {a.grid!r}")
+        parse_reduction(a.reduction)
+    if store.exists() and not overwrite:
+        g = zarr.open_group(store.zarr(), mode="r+", use_consolidated=False)
         old = g.attrs.get("pointmill:layout")
         if old != layout_attrs:
-            from pointmill.catalog.errors import PointmillError
-
             raise PointmillError(f"mosaic {path} exists with another grid ({old} != {layout_attrs}); "
                                  "choose another output or remove it")
-        missing = [a for a in arrays if a.name not in g]
-        if not missing:
-            return
-        arrays = missing
-        mode_new = False
-    else:
-        g = zarr.open_group(path, mode="w", zarr_format=3)
-        mode_new = True
-    if mode_new:
-        g.attrs.update({
-            "proj:wkt2": crs["wkt2"],
-            "proj:epsg": crs["epsg"],
-            "proj:code": f"EPSG:{crs['epsg']}" if crs["epsg"] else None,
-            "spatial:dimensions": ["y", "x"],
-            "spatial:transform": list(layout.transform),
-            "spatial:bbox": [xmin, ymin, xmax, ymax],
-            "spatial:shape": list(layout.shape),
-            "spatial:registration": "pixel",
-            "crs_wkt": crs["wkt2"],
-            "GeoTransform": " ".join(repr(v) for v in gt),
-            "pointmill:layout": layout_attrs,
-            **(attrs or {}),
-        })
-        xs = layout.x_centres()
-        ys = layout.y_centres()
-        g.create_array("x", data=xs, chunks=(len(xs),), dimension_names=["x"],
-                       attributes={"standard_name": "projection_x_coordinate", "units": "m", "axis": "X"})
-        g.create_array("y", data=ys, chunks=(len(ys),), dimension_names=["y"],
-                       attributes={"standard_name": "projection_y_coordinate", "units": "m", "axis": "Y"})
-        sr = g.create_array("spatial_ref", shape=(), dtype="int64", fill_value=0, dimension_names=[])
-        sr[...] = 0
-        sr.attrs.update({**crs["cf"], "crs_wkt": crs["wkt2"], "spatial_ref": crs["wkt2"],
-                         "GeoTransform": " ".join(repr(v) for v in gt)})
-        mt = (attrs or {}).get("pointmill:morphology_transform")
-        if mt is not None:  # the coarse morphology grid's own grid mapping
-            c, _, x0, _, _, y1 = mt
-            srm = g.create_array("spatial_ref_m", shape=(), dtype="int64", fill_value=0, dimension_names=[])
-            srm[...] = 0
-            mgt = " ".join(repr(v) for v in (x0, c, 0.0, y1, 0.0, -c))
-            srm.attrs.update({**crs["cf"], "crs_wkt": crs["wkt2"], "spatial_ref": crs["wkt2"], "GeoTransform": mgt})
-        for name, (dims, values, a) in (extra_coords or {}).items():
-            g.create_array(name, data=values, chunks=values.shape, dimension_names=list(dims), attributes=a)
+        if "pointmill:arrays" not in g.attrs:
+            raise PointmillError(f"mosaic {path} was written by an older pointmill (a flat Zarr v3 group without "
+                                 "overviews); run mode = 'full' into a new output")
+        known = dict(g.attrs["pointmill:arrays"])
+        missing = [a for a in arrays if a.name not in known]
+        if missing:
+            if {a.grid for a in missing} - set(g.attrs["pointmill:grids"]):
+                raise PointmillError(f"mosaic {path} has no {sorted({a.grid for a in missing})} grid; "
+                                     "run mode = 'full' into a new output")
+            fmt = g.metadata.zarr_format
+            crs = _crs_attrs(crs_wkt)
+            _create_arrays(g, missing, g.attrs["pointmill:grids"], crs, fmt)
+            known.update(_array_records(missing))
+            g.attrs["pointmill:arrays"] = known
+            consolidate(store)
+        return str(g.attrs.get("pointmill:mosaic_id", ""))
+    if store.exists():
+        store.remove()
+    fmt = zarr_format
+    crs = _crs_attrs(crs_wkt)
+    g = zarr.open_group(store.zarr(), mode="w", zarr_format=fmt)
+    grid_records = {}
+    for gs in all_grids:
+        levels = _level_geometry(layout.bounds, gs.cell, gs.chunk)
+        base_path = GRID_GROUPS[gs.name]
+        for lev in levels:
+            k = lev["level"]
+            lev["path"] = "/".join(p for p in (base_path, f"overviews/{k}" if k else "") if p)
+        grid_records[gs.name] = {"group": base_path, "cell": gs.cell, "chunk": gs.chunk, "levels": levels,
+                                 "extra_dims": sorted(gs.extra_coords)}
+        _write_grid_group(g, gs.name, levels, crs, gs.extra_coords, fmt, gs.attrs)
+    mosaic_id = uuid.uuid4().hex
+    xmin, ymin, xmax, ymax = layout.bounds
+    g.attrs.update({
+        "spatial:bbox": [xmin, ymin, xmax, ymax],
+        "pointmill:layout": layout_attrs,
+        "pointmill:mosaic_id": mosaic_id,
+        "pointmill:format": {"version": FORMAT_VERSION, "zarr_format": fmt},
+        "pointmill:grids": grid_records,
+        "pointmill:arrays": _array_records(arrays),
+        **(attrs or {}),
+    })
+    _create_arrays(g, arrays, grid_records, crs, fmt)
+    consolidate(store)
+    return mosaic_id
+
+
+def _array_records(arrays: list[ArraySpec]) -> dict:
+    out = {}
     for a in arrays:
-        shape = tuple(_dim_len(g, d, layout) for d in a.dims)
-        g.create_array(a.name, shape=shape, chunks=a.chunk_per_tile, dtype=a.dtype, fill_value=a.fill,
-                       dimension_names=list(a.dims), attributes=a.attrs)
-    consolidate(path)
+        nodata = None if (isinstance(a.fill, float) and np.isnan(a.fill)) else a.fill
+        out[a.name] = {"grid": a.grid, "dims": list(a.dims), "dtype": a.dtype, "nodata": nodata,
+                       "reduction": a.reduction, "units": a.attrs.get("units", ""),
+                       "long_name": a.attrs.get("long_name", a.name)}
+    return out
 
 
-def consolidate(path: str) -> None:
-    """Consolidate the group's metadata (xarray opens it faster; zarr v3 warns that it is an extension)."""
+def _create_arrays(g, arrays: list[ArraySpec], grid_records: dict, crs: dict, fmt: int) -> None:
+    for a in arrays:
+        rec = grid_records[a.grid]
+        for lev in rec["levels"]:
+            sub = g if lev["path"] == "" else g[lev["path"]]
+            h, w = lev["shape"]
+            lead = tuple(int(sub[d].shape[0]) for d in a.dims[:-2])
+            attrs = {**a.attrs, "_CRS": crs["gdal"], "grid_mapping": "spatial_ref", "coordinates": "spatial_ref"}
+            if lev["level"]:
+                attrs["resampling_method"] = a.reduction
+            _new_array(sub, a.name, shape=lead + (h, w), chunks=tuple(a.chunk_per_tile), dtype=a.dtype, fill=a.fill,
+                       dims=a.dims, attrs=attrs, fmt=fmt)
+
+
+def consolidate(path) -> None:
+    """Consolidate the metadata (xarray and GDAL open the mosaic from it, and faster)."""
     import warnings
 
+    store = open_store(path) if not isinstance(path, MosaicStore) else path
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="Consolidated metadata", category=UserWarning)
-        zarr.consolidate_metadata(path)
+        zarr.consolidate_metadata(store.zarr())
 
 
-def _dim_len(g, dim: str, layout: MosaicLayout) -> int:
-    if dim == "y":
-        return layout.shape[0]
-    if dim == "x":
-        return layout.shape[1]
-    return int(g[dim].shape[0])
+def open_mosaic_group(path, mode: str = "r"):
+    """The root group of a mosaic (``path``: a path, URL or :class:`~workers.store.MosaicStore`)."""
+    store = open_store(path)
+    if mode == "r":
+        return zarr.open_group(store.zarr(read_only=True), mode="r")
+    return zarr.open_group(store.zarr(), mode=mode, use_consolidated=False)
+
+
+def grid_info(g) -> dict:
+    """``pointmill:grids`` of a mosaic group: per grid, its group, cell, chunk and levels."""
+    return dict(g.attrs["pointmill:grids"])
+
+
+def grid_arrays(g, grid: str) -> dict:
+    """The layers of one grid: name -> record (dims, dtype, nodata, reduction, units)."""
+    return {k: v for k, v in g.attrs["pointmill:arrays"].items() if v["grid"] == grid}
+
+
+def level_path(g, grid: str, level: int) -> str:
+    """Group path of ``level`` of ``grid`` ("" for the base grid's level 0)."""
+    return grid_info(g)[grid]["levels"][level]["path"]
+
+
+def array_path(g, name: str, level: int = 0) -> str:
+    rec = g.attrs["pointmill:arrays"][name]
+    p = level_path(g, rec["grid"], level)
+    return f"{p}/{name}" if p else name
 
 
 class MosaicWriter:
-    """Writes the tiles of a chunk into an existing mosaic (opened lazily, once per process)."""
+    """Writes the tiles of a chunk into an existing mosaic (opened lazily, once per process).
 
-    def __init__(self, path: str, layout: MosaicLayout):
-        self.path = str(path)
+    ``mosaic_id`` (from :func:`create_mosaic`) is checked on open: a writer never writes into
+    another mosaic that has replaced the one it was made for.
+    """
+
+    def __init__(self, path, layout: MosaicLayout, mosaic_id: str | None = None):
+        self.store = open_store(path)
+        self.path = str(self.store)
         self.layout = layout
+        self.mosaic_id = mosaic_id
         self._group = None
         self._arrays: dict = {}  # opened once: each open reads the array's metadata
 
     @property
     def group(self):
         if self._group is None:
-            self._group = zarr.open_group(self.path, mode="r+", use_consolidated=False)
+            g = zarr.open_group(self.store.zarr(), mode="r+", use_consolidated=False)
+            found = g.attrs.get("pointmill:mosaic_id")
+            if self.mosaic_id and found != self.mosaic_id:
+                raise PointmillError(f"mosaic {self.path} was re-created (id {found}, expected {self.mosaic_id}); "
+                                     "the job must be prepared again")
+            self._group = g
         return self._group
 
     def write_tile(self, ti: int, tj: int, layers: dict[str, np.ndarray]) -> None:
@@ -183,7 +379,10 @@ class MosaicWriter:
         for name, data in layers.items():
             arr = self._arrays.get(name)
             if arr is None:
-                arr = self._arrays[name] = self.group[name]
+                g = self.group
+                if name not in g.attrs["pointmill:arrays"]:
+                    raise PointmillError(f"mosaic {self.path} has no layer {name!r}")
+                arr = self._arrays[name] = g[array_path(g, name)]
             ny_tile, nx_tile = arr.chunks[-2], arr.chunks[-1]
             if data.shape[-2:] != (ny_tile, nx_tile):
                 raise ValueError(f"layer {name}: tile of shape {data.shape[-2:]}, expected {(ny_tile, nx_tile)}")
@@ -204,9 +403,8 @@ async def _write_all(writes) -> None:
     await asyncio.gather(*(arr.async_array.setitem(index, data) for arr, index, data in writes))
 
 
-def read_attrs(path: str) -> dict:
-    g = zarr.open_group(str(path), mode="r")
-    return dict(g.attrs)
+def read_attrs(path) -> dict:
+    return dict(open_mosaic_group(path, "r").attrs)
 
 
 def dumps_spec(spec_dict: dict) -> str:
