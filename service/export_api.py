@@ -76,24 +76,23 @@ class ExportRecord:
 # -- the export library, behind one function ------------------------------------------------------------
 def check_export(mosaic: str, req: ExportRequest) -> None:
     """Refuse, before queuing, what :func:`run_export` cannot do (naming the field)."""
-    import zarr
+    from pointmill.workers.mosaic import Mosaic
 
-    g = zarr.open_group(mosaic, mode="r")
+    m = Mosaic.open(mosaic)
     if req.kind == "cog":
         layer = req.layer or "dtm"
-        if layer not in g:
-            raise OptionError("layer", f"the mosaic has no layer {layer!r}")
-        dims = tuple(g[layer].metadata.dimension_names or ())
-        if dims != ("y", "x"):
+        if layer not in m.layers:
+            raise OptionError("layer", f"the mosaic has no layer {layer!r} (it has: {', '.join(sorted(m.layers))})")
+        if m.layers[layer].grid != "base":
             raise OptionError("layer", f"{layer!r} is on the morphology grid; this export library writes "
                                        "base-grid layers only")
         if req.level != 0:
             raise OptionError("level", "this export library writes full resolution only (level 0)")
         if req.bbox is not None:
             raise OptionError("bbox", "this export library writes the whole mosaic only")
-    elif req.kind == "footprints" and "building_height" not in g:
+    elif req.kind == "footprints" and "building_height" not in m.layers:
         raise OptionError("kind", "the mosaic has no building_height layer: run the job with 'morphology'")
-    elif req.kind == "umep" and "lambda_p" not in g:
+    elif req.kind == "umep" and "lambda_p" not in m.layers:
         raise OptionError("kind", "the mosaic has no morphology layers: run the job with 'morphology'")
 
 

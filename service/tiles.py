@@ -8,7 +8,7 @@ coarser than a pixel is chosen, and each pixel takes the value of the level's ce
 in (nearest). Cells without data are transparent.
 
 All reads of mosaic cells go through :func:`read_window` (and the grid each level has,
-:func:`level_grid`): the one place that knows how levels are stored.
+:func:`level_grid`), over :class:`pointmill.workers.mosaic.Mosaic`, the mosaic's reader.
 """
 from __future__ import annotations
 
@@ -153,28 +153,33 @@ def choose_level(pixel: float, res0: float, nlevels: int) -> int:
 @dataclass
 class Layer:
     name: str
-    grid: str                 # "base" or "morph"
+    grid: str                 # "base" or "morphology"
     dtype: str
-    fill: float | int | None
+    fill: float | int | None  # None: NaN
     per_direction: bool = False
     long_name: str = ""
     units: str = ""
     flags: dict[int, str] | None = None  # categorical layers: value -> meaning
+    reduction: str = ""                  # how its overviews are made
 
 
 @dataclass
 class MosaicSource:
-    """An opened mosaic: its CRS, its grids and its layers, and the Zarr arrays behind them."""
+    """An opened mosaic: its CRS, the levels of its grids, its layers, and the reader behind them."""
 
     path: str
     crs_wkt: str
     epsg: int | None
-    grids: dict[str, Grid]
+    levels: dict[str, list[Grid]]   # grid -> its levels, level 0 first
     layers: dict[str, Layer]
-    arrays: dict[str, object] = field(repr=False, default_factory=dict)
-    chunks: dict[str, int] = field(default_factory=dict)   # grid -> chunk side (cells)
+    reader: object = field(repr=False, default=None)  # workers.mosaic.Mosaic
     directions: np.ndarray | None = None
     stamp: int = 0
+
+    @property
+    def grids(self) -> dict[str, Grid]:
+        """Level 0 of each grid."""
+        return {k: v[0] for k, v in self.levels.items()}
 
     def layer(self, name: str) -> Layer:
         if name not in self.layers:
@@ -182,9 +187,7 @@ class MosaicSource:
         return self.layers[name]
 
     def nlevels(self, grid: str) -> int:
-        """Levels of ``grid``: halving from the base until one chunk holds the whole grid."""
-        g, c = self.grids[grid], self.chunks[grid]
-        return 1 + max(0, math.ceil(math.log2(max(g.ny, g.nx) / c))) if max(g.ny, g.nx) > c else 1
+        return len(self.levels[grid])
 
     def direction_index(self, direction: float | None) -> int:
         d = self.directions
@@ -196,109 +199,74 @@ class MosaicSource:
         i = int(np.argmin(diff))
         if diff[i] > 1e-6:
             raise OptionError("direction", f"no wind direction {direction:g}° in {self.path} (it has: "
-                            f"{', '.join(f'{v:g}' for v in d)})")
+                                           f"{', '.join(f'{v:g}' for v in d)})")
         return i
 
 
 def _stamp(path: str) -> int:
-    """Changes when the mosaic's metadata is rewritten (creation, consolidation at a job's end)."""
+    """Changes when the mosaic's metadata is rewritten (creation, consolidation at a job's end);
+    0 for a mosaic behind a URL (its version then comes from the jobs alone)."""
+    if "://" in str(path):
+        return 0
     p = Path(path)
     best = 0
-    for name in ("zarr.json", ".zmetadata", ".zgroup"):
+    for name in ("zarr.json", ".zmetadata", ".zattrs", ".zgroup"):
         try:
             best = max(best, (p / name).stat().st_mtime_ns)
-        except FileNotFoundError:
+        except (FileNotFoundError, NotADirectoryError):
             pass
     return best
 
 
+def _grid(lv) -> Grid:
+    a, _, c, _, e, f = lv.transform
+    return Grid(float(c), float(f), float(a), int(lv.shape[0]), int(lv.shape[1]))
+
+
 def open_source(path: str) -> MosaicSource:
-    """Open the mosaic at ``path`` for reading tiles (the base grid and the morphology grid)."""
-    import zarr
+    """Open the mosaic at ``path`` (a path or URL) with :class:`pointmill.workers.mosaic.Mosaic`."""
+    from pointmill.workers.mosaic import Mosaic
 
-    from pyproj import CRS
-
-    if not Path(path).exists():
+    if "://" not in str(path) and not Path(path).exists():
         raise TileError(f"no mosaic at {path} (yet)")
-    g = zarr.open_group(str(path), mode="r")
-    attrs = dict(g.attrs)
-    wkt = attrs.get("proj:wkt2") or attrs.get("crs_wkt")
-    if not wkt:
-        raise TileError(f"{path} has no CRS attribute (proj:wkt2)")
-    crs = CRS.from_user_input(wkt)
-    a, _, c, _, e, f = attrs["spatial:transform"][:6]
-    ny, nx = attrs["spatial:shape"]
-    grids = {"base": Grid(float(c), float(f), float(a), int(ny), int(nx))}
-    chunks: dict[str, int] = {}
+    try:
+        m = Mosaic.open(str(path))
+        levels = {k: [_grid(lv) for lv in v] for k, v in m.grids.items()}
+        infos = m.layers
+    except PointmillError as exc:
+        raise TileError(str(exc)) from None
     layers: dict[str, Layer] = {}
-    arrays: dict[str, object] = {}
-    for name, arr in g.arrays():
-        dims = tuple(getattr(arr.metadata, "dimension_names", None) or ())
-        if dims[-2:] == ("y", "x") and len(dims) == 2:
-            kind = "base"
-        elif dims[-2:] == ("ym", "xm") and len(dims) in (2, 3):
-            kind = "morph"
-        else:
-            continue
-        at = dict(arr.attrs)
+    for name, info in infos.items():
+        at = dict(m.array(name, 0).attrs)
         flags = None
         if "flag_values" in at:
             meanings = str(at.get("flag_meanings", "")).split()
             flags = {int(v): (meanings[i] if i < len(meanings) else str(v)) for i, v in enumerate(at["flag_values"])}
-        elif arr.dtype.kind in "ui" and name.endswith("_mask"):
+        elif np.dtype(info.dtype).kind in "ui":
             flags = {0: "no", 1: "yes"}
-        fill = arr.fill_value
-        layers[name] = Layer(name, kind, arr.dtype.name, None if fill is None else fill.item()
-                             if hasattr(fill, "item") else fill, per_direction=len(dims) == 3,
-                             long_name=str(at.get("long_name", "")), units=str(at.get("units", "")), flags=flags)
-        arrays[name] = arr
-        chunks.setdefault(kind, int(arr.chunks[-1]))
-        if kind == "morph" and "morph" not in grids:
-            mt = attrs.get("pointmill:morphology_transform")
-            if mt is None:
-                raise TileError(f"{path} has morphology layers but no pointmill:morphology_transform")
-            grids["morph"] = Grid(float(mt[2]), float(mt[5]), float(mt[0]), int(arr.shape[-2]), int(arr.shape[-1]))
-    directions = np.asarray(g["direction"][:], float) if "direction" in g else None
-    return MosaicSource(str(path), wkt, crs.to_epsg(), grids, layers, arrays, chunks, directions, _stamp(path))
+        layers[name] = Layer(name, info.grid, info.dtype, info.nodata, per_direction=len(info.dims) == 3,
+                             long_name=info.long_name or "", units=info.units or "", flags=flags,
+                             reduction=info.reduction)
+    directions = None if m.directions is None else np.asarray(m.directions, float)
+    return MosaicSource(str(path), m.crs_wkt, m.epsg, levels, layers, m, directions, _stamp(path))
 
 
 def level_grid(src: MosaicSource, grid: str, level: int) -> Grid:
-    """The grid of ``level`` (0 = base): cells of res · 2^level, ceil(n / 2^level) of them."""
-    g = src.grids[grid]
-    s = 1 << level
-    return Grid(g.x0, g.y1, g.res * s, -(-g.ny // s), -(-g.nx // s))
+    """The grid of ``level`` of ``grid`` (0 = full resolution): cells of res0 · 2^level."""
+    return src.levels[grid][level]
 
 
 def read_window(src: MosaicSource, layer: str, level: int, rows: tuple[int, int], cols: tuple[int, int],
                 direction: int | None = None) -> np.ndarray:
-    """Cells [r0, r1) x [c0, c1) of ``layer`` at ``level`` as float32, NaN where there is no data.
+    """Cells [r0, r1) x [c0, c1) of ``layer`` at overview ``level`` as float32, NaN where there is no data.
 
     For a per-direction layer, ``direction`` is the index of one wind direction; None reads
     them all (a leading axis).
-
-    Until the mosaic stores overviews, a level's cell is the base cell at the centre of the
-    2^level x 2^level block it covers (a strided read of the base level).
     """
-    lay = src.layer(layer)
-    arr = src.arrays[layer]
-    g = src.grids[lay.grid]
+    src.layer(layer)
     (r0, r1), (c0, c1) = rows, cols
-    s = 1 << level
-    lead = ((slice(None) if direction is None else direction),) if lay.per_direction else ()
-    if level == 0:
-        out = np.asarray(arr[lead + (slice(r0, r1), slice(c0, c1))])
-    else:
-        ri = np.minimum(np.arange(r0, r1) * s + s // 2, g.ny - 1)
-        ci = np.minimum(np.arange(c0, c1) * s + s // 2, g.nx - 1)
-        if lay.per_direction and direction is None:
-            lead = (np.arange(arr.shape[0]),)
-        out = np.asarray(arr.get_orthogonal_selection(lead + (ri, ci)))
-    if out.dtype.kind == "f":
-        return out.astype(np.float32, copy=False)
-    res = out.astype(np.float32)
-    if lay.fill is not None:
-        res[out == lay.fill] = np.nan
-    return res
+    r = src.reader.read(layer, level, window=(r0, r1, c0, c1), direction=direction)
+    return np.asarray(r.data, dtype=np.float32)
 
 
 class SourceCache:
@@ -434,7 +402,7 @@ class Style:
 
 def sample_tile(src: MosaicSource, layer: str, z: int, x: int, y: int, *, direction: int | None = None,
                 hillshade_of: bool = False, z_factor: float = 1.0) -> tuple[np.ndarray | None, int]:
-    """The (256, 256) float32 values of tile z/x/y (NaN = no data) and the level read; None if empty."""
+    """The (256, 256) float32 values of tile z/x/y (NaN = no data) and the overview level read; None if empty."""
     check_tile(z, x, y)
     lay = src.layer(layer)
     grid0 = src.grids[lay.grid]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import math
+import warnings
 
 import numpy as np
 import pytest
@@ -11,7 +12,7 @@ from pyproj import Transformer
 
 from pointmill.service import tiles as T
 
-from .viewer_support import CELL, CRS, MCELL, NODATA_EAST, X0, Y0, H, cell_centre, make_mosaic
+from .viewer_support import CRS, MCELL, NODATA_EAST, X0, Y0, H, cell_centre, make_mosaic, touch_metadata
 
 TO_LL = Transformer.from_crs(CRS, "EPSG:4326", always_xy=True)
 TO_MERC = Transformer.from_crs(CRS, "EPSG:3857", always_xy=True)
@@ -145,6 +146,31 @@ def test_zoomed_out_tiles_read_a_coarser_level(src):
     assert seen[19] == 0 and seen[13] == src.nlevels("base") - 1 > 0
 
 
+@pytest.mark.parametrize("layer, reduce", [("dtm", np.nanmean), ("dsm", np.nanmax)])
+def test_zoomed_out_pixels_are_the_overview_reduction_of_the_base_cells(src, mosaic, layer, reduce):
+    """A pixel of a tile read from level L shows the documented reduction (DTM: mean, DSM: max, no data
+    ignored) of the 2^L x 2^L base cells under its level cell: checked against the truth arrays."""
+    truth = mosaic[1][layer].astype(np.float64)
+    lon, lat = TO_LL.transform(X0 + 75, Y0 + 50)
+    checked = 0
+    for z in (13, 14, 15):
+        tx, ty, _, _ = slippy(lon, lat, z)
+        values, level = T.sample_tile(src, layer, z, tx, ty)
+        assert level >= 1
+        s = 2 ** level
+        mx, my = T.tile_coords(CRS, z, tx, ty)
+        rr, cc = T.level_grid(src, "base", level).index(mx, my)
+        inside = (rr >= 0) & (cc >= 0) & (rr * s < truth.shape[0]) & (cc * s < truth.shape[1])
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN blocks: NaN, as wanted
+            want = np.array([reduce(truth[r * s:(r + 1) * s, c * s:(c + 1) * s])
+                             for r, c in zip(rr[inside], cc[inside])])
+        np.testing.assert_allclose(values[inside], want, rtol=1e-6, equal_nan=True)
+        assert np.isnan(values[~inside]).all()
+        checked += inside.sum()
+    assert checked > 1000
+
+
 def test_morphology_cell_and_direction(src, mosaic):
     t = mosaic[1]
     row, col = 2, 4
@@ -249,7 +275,7 @@ def test_point_values(src, mosaic):
     x, y = X0 + 30.2, Y0 + H - 29.7  # base cell (29, 30); morphology cell (1, 1)
     pv = T.point_values(src, x, y)
     v = pv["values"]
-    assert pv["cells"] == {"base": {"row": 29, "col": 30}, "morph": {"row": 1, "col": 1}}
+    assert pv["cells"] == {"base": {"row": 29, "col": 30}, "morphology": {"row": 1, "col": 1}}
     assert v["dtm"] == float(t["dtm"][29, 30]) and v["dsm"] == float(t["dsm"][29, 30])
     assert v["chm"] == pytest.approx(12.0)  # inside the block
     assert v["lambda_p"] == float(t["lambda_p"][1, 1])
@@ -284,15 +310,13 @@ def test_cache_is_an_lru_bounded_in_bytes_and_drops_old_versions():
 
 
 def test_source_reopens_when_the_mosaic_is_rewritten(tmp_path):
-    import os
-
     p = str(tmp_path / "m.zarr")
     t0 = make_mosaic(p)["dtm"][0, 0]
     cache = T.SourceCache()
     a = cache.get(p)
     assert cache.get(p) is a
     make_mosaic(p, dtm_offset=5.0)
-    os.utime(os.path.join(p, "zarr.json"), ns=(a.stamp + 10**9, a.stamp + 10**9))
+    touch_metadata(p)
     b = cache.get(p)
     assert b is not a and b.stamp > a.stamp
     assert T.read_window(b, "dtm", 0, (0, 1), (0, 1))[0, 0] == np.float32(t0 + np.float32(5.0))

@@ -20,7 +20,7 @@ from pointmill.service.server import Service
 from pointmill.service.store import MemoryStore
 
 from .test_tiles import decode, slippy
-from .viewer_support import CRS, X0, Y0, H, finished_job, make_mosaic
+from .viewer_support import CRS, X0, Y0, H, finished_job, make_mosaic, touch_metadata
 
 READ = "pm_viewer_read_0123456789abcdefghijklmnopqrs"
 SUBMIT = "pm_viewer_submit_0123456789abcdefghijklmnopq"
@@ -193,10 +193,7 @@ def test_a_job_rewriting_the_mosaic_invalidates_its_tiles(env):
     assert len(cache) == 1  # the tiles of the older versions are gone
 
     # a rewrite from outside the service (pointmill run) is seen through the metadata's mtime
-    import os
-
-    st = (out / "zarr.json").stat().st_mtime_ns + 10**9
-    os.utime(out / "zarr.json", ns=(st, st))
+    touch_metadata(out)
     assert http.get(url, headers=H_(READ)).headers["x-cache"] == "miss"
 
 

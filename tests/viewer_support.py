@@ -39,27 +39,33 @@ def truth():
             "lambda_f_mean": lf.mean(axis=0), "directions": dirs}
 
 
-def make_mosaic(path, *, dtm_offset: float = 0.0) -> dict:
-    """Write the mosaic at ``path`` (a new Zarr group) and return its truth arrays."""
-    import zarr
-
+def make_mosaic(path, *, dtm_offset: float = 0.0, overviews: bool = True) -> dict:
+    """Write the mosaic at ``path`` (a new mosaic, tile by tile, then its overviews); returns its truth."""
     from pointmill.catalog.grid import MosaicLayout, TileGrid
     from pointmill.workers.morphology import MorphologyParams
     from pointmill.workers.morphology_stage import morphology_arrays
-    from pointmill.workers.writer import create_mosaic, mosaic_arrays
+    from pointmill.workers.overviews import update_overviews
+    from pointmill.workers.writer import MosaicWriter, create_mosaic, mosaic_arrays
 
     layout = MosaicLayout.covering(TileGrid(TILE, CELL), (X0, Y0, X0 + W, Y0 + H))
     params = MorphologyParams(cell=MCELL, directions=4)
-    marr, coords, attrs = morphology_arrays(layout, params)
-    arrays = mosaic_arrays(layout, ["dsm", "dtm", "chm"], extra=marr)
-    create_mosaic(path, layout, CRS, arrays, extra_coords=coords, attrs=attrs, overwrite=True)
+    extra, grid, attrs = morphology_arrays(layout, params)
+    arrays = mosaic_arrays(layout, ["dsm", "dtm", "chm"], extra)
+    mid = create_mosaic(path, layout, CRS, arrays, grids=[grid], attrs=attrs, overwrite=True)
     t = truth()
     if dtm_offset:
         t["dtm"] = t["dtm"] + np.float32(dtm_offset)
         t["dsm"] = t["dsm"] + np.float32(dtm_offset)
-    g = zarr.open_group(str(path), mode="r+", use_consolidated=False)
-    for k in ("dsm", "dtm", "chm", "dtm_filled", "lambda_p", "lambda_f", "lambda_f_mean"):
-        g[k][...] = t[k]
+    w = MosaicWriter(path, layout, mid)
+    n, m = int(TILE / CELL), int(TILE / MCELL)
+    for ti, tj in layout.tiles():
+        r, c = (layout.tj1 - tj), (ti - layout.ti0)
+        tile = {k: t[k][r * n:(r + 1) * n, c * n:(c + 1) * n] for k in ("dsm", "dtm", "chm", "dtm_filled")}
+        tile.update({k: t[k][..., r * m:(r + 1) * m, c * m:(c + 1) * m]
+                     for k in ("lambda_p", "lambda_f", "lambda_f_mean")})
+        w.write_tile(ti, tj, tile)
+    if overviews:
+        update_overviews(str(path))
     return t
 
 
@@ -76,3 +82,14 @@ def finished_job(store, output: Path, **spec):
     store.claim(job.id)
     store.set_state(job.id, JobState.SUCCEEDED, report={"state": "succeeded"})
     return store.get_job(job.id)
+
+
+def touch_metadata(path, ahead_ns: int = 10**9) -> None:
+    """Move the mosaic's metadata mtime forward, as a rewrite by another process would."""
+    import os
+
+    for name in ("zarr.json", ".zmetadata"):
+        f = Path(path) / name
+        if f.exists():
+            t = f.stat().st_mtime_ns + ahead_ns
+            os.utime(f, ns=(t, t))

@@ -212,7 +212,7 @@ function fillLayerSelect() {
   for (const l of state.meta.layers) {
     const o = document.createElement('option');
     o.value = l.name;
-    o.textContent = (NAMES[l.name] ? NAMES[l.name] + ' – ' : '') + l.name + (l.grid === 'morph' ? ` (${l.cell} m)` : '');
+    o.textContent = (NAMES[l.name] ? NAMES[l.name] + ' – ' : '') + l.name + (l.grid === 'morphology' ? ` (${l.cell} m)` : '');
     sel.append(o);
   }
   const wanted = new URLSearchParams(location.hash.slice(1)).get('layer');
