@@ -56,18 +56,23 @@ def pixel_size(z: int) -> float:
     return 2 * MERC_HALF / (1 << z) / TILE
 
 
-def _lerp_weights(n: int, m: int) -> np.ndarray:
-    """(n, m) matrix interpolating linearly from m nodes at pixel positions linspace(0, n-1, m) to n pixels."""
+def _lerp_index(n: int, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """For n pixels, the lattice node before each (of m nodes at pixel positions linspace(0, n-1, m)) and
+    the fraction of the way to the next."""
     pos = np.arange(n) * (m - 1) / (n - 1)
-    i = np.minimum(np.floor(pos).astype(int), m - 2)
-    f = pos - i
-    w = np.zeros((n, m))
-    w[np.arange(n), i] = 1 - f
-    w[np.arange(n), i + 1] = f
-    return w
+    i = np.minimum(np.floor(pos).astype(np.intp), m - 2)
+    return i, pos - i
 
 
-_W = _lerp_weights(TILE, LATTICE)
+_LI, _LF = _lerp_index(TILE, LATTICE)
+
+
+def _bilinear(lattice: np.ndarray) -> np.ndarray:
+    """(TILE, TILE) bilinear interpolation of a (LATTICE, LATTICE) lattice (gathers, not BLAS: a tiny
+    matrix product through a threaded BLAS costs tens of ms on a busy machine)."""
+    i, f = _LI, _LF
+    rows = lattice[i] * (1 - f)[:, None] + lattice[i + 1] * f[:, None]
+    return rows[:, i] * (1 - f)[None, :] + rows[:, i + 1] * f[None, :]
 
 
 @dataclass(frozen=True)
@@ -124,7 +129,7 @@ def tile_coords(crs_wkt: str, z: int, x: int, y: int, *, exact: bool = False) ->
     pos = np.linspace(0, TILE - 1, LATTICE)
     X, Y = np.meshgrid(xmin + (pos + 0.5) * px, ymax - (pos + 0.5) * px)
     lx, ly = tr.transform(X, Y)
-    return _W @ lx @ _W.T, _W @ ly @ _W.T
+    return _bilinear(np.asarray(lx)), _bilinear(np.asarray(ly))
 
 
 def lattice_bounds(crs_wkt: str, z: int, x: int, y: int) -> tuple[float, float, float, float]:

@@ -24,6 +24,13 @@ def test_wheel_installs_only_the_pointmill_namespace(tmp_path):
     assert tops == {"pointmill"}, tops
     for sub in ("catalog", "workers", "service", "testing", "workers/ground"):
         assert f"pointmill/{sub}/__init__.py" in names, sub
+    # the map viewer's page and the vendored JavaScript, with its licences, are package data
+    from pointmill.service.viewer import vendored_files
+
+    static = {n.removeprefix("pointmill/service/static/") for n in names if n.startswith("pointmill/service/static/")}
+    assert {"viewer/index.html", "viewer/viewer.js", "viewer/viewer.css"} <= static
+    assert set(vendored_files()) <= static, set(vendored_files()) - static
+    assert {"vendor/maplibre-gl-6.22.0/LICENSE.txt", "vendor/swagger-ui-dist-5.36.0/LICENSE"} <= static
     entry = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
     assert "pointmill = pointmill.service.cli:main" in entry
 
