@@ -129,7 +129,7 @@ async function followSelectedJob() {
   const key = `${j.state}:${p.done}:${p.failed}`;
   if (key !== state.lastProgress) {
     state.lastProgress = key;
-    if (state.meta) await loadMeta(false);  // new chunks landed: new version, fresh tiles
+    await loadMeta(!state.meta);  // new chunks landed: new version, fresh tiles (or the mosaic now exists)
   }
 }
 
