@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import datetime as dt
 import hashlib
-import json
 import os
 from pathlib import Path
 
@@ -167,6 +166,8 @@ def export_vpc(catalog: Catalog, path, statuses=("ok",)) -> int:
 
     Asset links are relative to the .vpc file when the data lies below its folder, else absolute.
     """
+    from .vpc import vpc_feature, write_vpc
+
     path = Path(path)
     base = path.resolve().parent
     feats = []
@@ -180,9 +181,5 @@ def export_vpc(catalog: Catalog, path, statuses=("ok",)) -> int:
             except ValueError:  # other drive
                 href = rec.path
             d = file_item(rec, href=href).to_dict(include_self_link=False, transform_hrefs=False)
-            d["links"] = []
-            feats.append(d)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "w") as f:
-        json.dump({"type": "FeatureCollection", "features": feats}, f)
-    return len(feats)
+            feats.append(vpc_feature(d, href=href, zmin=rec.bounds[2], zmax=rec.bounds[5]))
+    return write_vpc(path, feats)

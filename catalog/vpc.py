@@ -7,7 +7,10 @@ native bounds (``proj:bbox``). Reading one yields the member files, so that a sc
 scans its files; the CRS it states can stand in for files that carry none.
 
 The JSON is read leniently (PDAL writes ``"datetime": "0-01-01T00:00:00Z"``, which strict STAC
-readers reject).
+readers reject). :func:`vpc_feature` writes what PDAL's wrench, QGIS' point-cloud provider and
+lasR accept: STAC 1.0.0 items (``stac_version`` "1.0.0" on every feature; they skip or reject
+others) with the pointcloud 1.0.0 and projection 1.1.0 extensions, ``proj:epsg`` where the CRS
+has an EPSG code and ``proj:wkt2`` always, 3-D ``bbox`` and ``proj:bbox``.
 """
 from __future__ import annotations
 
@@ -19,7 +22,12 @@ from urllib.parse import unquote, urlparse
 
 from .errors import CatalogError
 
-__all__ = ["VpcEntry", "read_vpc", "vpc_files", "vpc_crs_hints", "is_vpc"]
+__all__ = ["VpcEntry", "read_vpc", "vpc_files", "vpc_crs_hints", "is_vpc", "vpc_feature", "write_vpc",
+           "VPC_STAC_VERSION", "VPC_EXTENSIONS"]
+
+VPC_STAC_VERSION = "1.0.0"  # the version wrench, QGIS and lasR check for, on every feature
+VPC_EXTENSIONS = ["https://stac-extensions.github.io/pointcloud/v1.0.0/schema.json",
+                  "https://stac-extensions.github.io/projection/v1.1.0/schema.json"]
 
 
 @dataclass(frozen=True)
@@ -96,3 +104,38 @@ def vpc_crs_hints(paths) -> dict[str, str]:
                 if e.crs:
                     hints[e.path] = e.crs
     return hints
+
+
+def vpc_feature(item: dict, *, href: str, zmin: float, zmax: float) -> dict:
+    """A catalogue STAC item (dict) as a .vpc feature: STAC 1.0.0, projection 1.1.0 (``proj:epsg``)."""
+    props = dict(item["properties"])
+    code = props.pop("proj:code", None)
+    epsg = None
+    if isinstance(code, str) and code.upper().startswith("EPSG:"):
+        try:
+            epsg = int(code.split(":", 1)[1])
+        except ValueError:
+            epsg = None
+    props["proj:epsg"] = epsg
+    bbox = list(item["bbox"])[:4]
+    out = {
+        "type": "Feature",
+        "stac_version": VPC_STAC_VERSION,
+        "stac_extensions": list(VPC_EXTENSIONS),
+        "id": item["id"],
+        "geometry": item["geometry"],
+        "bbox": [bbox[0], bbox[1], float(zmin), bbox[2], bbox[3], float(zmax)],
+        "properties": props,
+        "links": [],
+        "assets": {"data": {**item["assets"]["data"], "href": href}},
+    }
+    return out
+
+
+def write_vpc(path, features: list[dict]) -> int:
+    """Write a .vpc (a FeatureCollection of :func:`vpc_feature` features); returns the feature count."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w") as f:
+        json.dump({"type": "FeatureCollection", "features": features}, f)
+    return len(features)

@@ -19,7 +19,6 @@ from pointmill.workers.morphology import (
     buffer_cells_needed,
     directions,
     tile_morphology,
-    umep_table,
 )
 
 CELL = 0.5
@@ -368,44 +367,6 @@ def test_seam_free_one_tile_equals_nine():
             for key in LAYERS_DIR:
                 np.testing.assert_allclose(res[key], one[key][:, 2 - tj:3 - tj, ti:ti + 1], rtol=1e-12,
                                            atol=1e-12, err_msg=f"{key} tile {ti},{tj}")
-
-
-# ----------------------------------------------------------------------------- UMEP export
-def test_umep_table_format():
-    res = tile_morphology(tile_raster(square_array(10.0, 10.0), 10.0, 200.0), None, CELL,
-                          MorphologyParams(directions=8), BUF)
-    files = umep_table(res, MorphologyParams(directions=8), [(0, 0), (1, 1)], ids=[7, 9], prefix="city")
-    assert sorted(files) == ["city_IMPGrid_anisotropic_7.txt", "city_IMPGrid_anisotropic_9.txt",
-                             "city_IMPGrid_isotropic.txt"]
-    lines = files["city_IMPGrid_anisotropic_7.txt"].splitlines()
-    assert lines[0] == " Wd pai   fai   zH  zHmax   zHstd zd z0"
-    assert len(lines) == 1 + 8
-    rows = np.loadtxt(lines[1:])
-    np.testing.assert_allclose(rows[:, 0], np.arange(8) * 45.0)
-    np.testing.assert_allclose(rows[:, 1], 0.25, atol=5e-4)
-    np.testing.assert_allclose(rows[0, 2], 0.25, atol=5e-4)
-    np.testing.assert_allclose(rows[1, 2], 0.25 * math.sqrt(2), atol=0.005)
-    np.testing.assert_allclose(rows[:, 3:5], 10.0, atol=5e-4)
-    np.testing.assert_allclose(rows[:, 6], res["zd_kanda"][0, 0], atol=5e-4)
-    np.testing.assert_allclose(rows[:, 7], res["z0_kanda_dir"][:, 0, 0], atol=5e-4)
-    assert lines[1] == "  0 0.250 0.250 10.000 10.000 0.000 %5.3f %5.3f" % (res["zd_kanda"][0, 0],
-                                                                               res["z0_kanda_dir"][0, 0, 0])
-    iso = files["city_IMPGrid_isotropic.txt"].splitlines()
-    assert iso[0] == " id  pai   fai   zH  zHmax   zHstd  zd  z0"
-    vals = np.loadtxt(iso[1:])
-    np.testing.assert_allclose(vals[:, 0], [7, 9])
-    np.testing.assert_allclose(vals[:, 2], res["lambda_f_mean"][[0, 1], [0, 1]], atol=5e-4)
-    mac = umep_table(res, MorphologyParams(directions=8), (0, 1), method="macdonald")
-    v = np.loadtxt(mac["pointmill_IMPGrid_isotropic.txt"].splitlines()[1:])
-    assert v[6] == pytest.approx(res["zd_macdonald"][0, 1], abs=5e-4)
-    with pytest.raises(OptionError):
-        umep_table(res, PARAMS, method="raupach")
-    with pytest.raises(ValueError):
-        umep_table(res, PARAMS)  # 16 directions asked, 8 computed
-    p2 = MorphologyParams(directions=[22.5, 200.0])
-    res2 = tile_morphology(tile_raster(square_array(10.0, 10.0), 10.0, 200.0), None, CELL, p2, BUF)
-    half = umep_table(res2, p2, (0, 0))
-    assert half["pointmill_IMPGrid_anisotropic_1.txt"].splitlines()[1].startswith(" 22.5 ")
 
 
 def test_job_spec_validates_morphology_options():

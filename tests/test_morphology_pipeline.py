@@ -108,4 +108,5 @@ def test_exports_from_the_mosaic(runs, tmp_path):
     iso = (tmp_path / "umep" / "pointmill_IMPGrid_isotropic.txt").read_text().splitlines()
     assert len(iso) == 1 + 36 and iso[0].split()[:3] == ["id", "pai", "fai"]
     aniso = (tmp_path / "umep" / "pointmill_IMPGrid_anisotropic_1.txt").read_text().splitlines()
-    assert aniso[0].split() == ["Wd", "pai", "fai", "zH", "zHmax", "zHstd", "zd", "z0"] and len(aniso) == 9
+    assert aniso[0].split() == ["Wd", "pai", "fai", "zH", "zHmax", "zHstd", "zd", "z0", "noOfPixels"]  # UMEP 2023
+    assert len(aniso) == 9 and iso[0].split()[-1] == "wai"

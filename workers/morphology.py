@@ -100,8 +100,6 @@ __all__ = [
     "macdonald",
     "kanda",
     "attributes",
-    "umep_table",
-    "write_umep_tables",
     "LAYERS_2D",
     "LAYERS_DIR",
 ]
@@ -782,73 +780,3 @@ def tile_morphology(building_height: np.ndarray, veg_height: np.ndarray | None, 
         "z0_kanda_dir": z0_kan_dir,
         "nodata_fraction": nodata_fraction,
     }
-
-
-# ----------------------------------------------------------------------------- UMEP text format
-_UMEP_ANISO_HEADER = " Wd pai   fai   zH  zHmax   zHstd zd z0"
-_UMEP_ISO_HEADER = " id  pai   fai   zH  zHmax   zHstd  zd  z0"
-_UMEP_FMT = "%4.3f %4.3f %5.3f %5.3f %5.3f %5.3f %5.3f"
-
-
-def umep_table(result: dict[str, np.ndarray], params: MorphologyParams, cells=None, *, method: str = "kanda",
-               ids=None, prefix: str = "pointmill") -> dict[str, str]:
-    """UMEP morphometric-calculator (grid) text files for a cell or a set of cells.
-
-    ``result`` is the output of :func:`tile_morphology`; ``cells`` a (row, col) pair or a
-    list of them (default: every cell, row-major); ``ids`` their grid ids (default
-    1, 2, ...); ``method`` the roughness method ("kanda" or "macdonald"). Returns
-    ``{file name: text}`` as UMEP writes them: one ``{prefix}_IMPGrid_anisotropic_{id}.txt``
-    per cell (``Wd pai fai zH zHmax zHstd zd z0``, one row per direction) and one
-    ``{prefix}_IMPGrid_isotropic.txt`` (``id pai fai zH zHmax zHstd zd z0``, one row per
-    cell, λf averaged over the directions). Directions are written with UMEP's ``%3d`` when
-    they are whole degrees, else with one decimal.
-    """
-    if method not in ("kanda", "macdonald"):
-        raise OptionError("method", f"unknown roughness method {method!r}; choose 'kanda' or 'macdonald'")
-    m = result["lambda_p"].shape[0]
-    if cells is None:
-        cells = [(i, j) for i in range(m) for j in range(m)]
-    elif len(cells) == 2 and np.isscalar(cells[0]):
-        cells = [tuple(cells)]
-    cells = [(int(i), int(j)) for i, j in cells]
-    if ids is None:
-        ids = list(range(1, len(cells) + 1))
-    if len(ids) != len(cells):
-        raise ValueError(f"{len(ids)} ids for {len(cells)} cells")
-    theta = directions(params)
-    if len(theta) != result["lambda_f"].shape[0]:
-        raise ValueError(f"params has {len(theta)} directions, the result {result['lambda_f'].shape[0]}")
-    whole = bool(np.all(theta == np.round(theta)))
-    wfmt = "%3d" if whole else "%5.1f"
-    zd_key, z0_key, z0d_key = (("zd_kanda", "z0_kanda", "z0_kanda_dir") if method == "kanda"
-                               else ("zd_macdonald", "z0_macdonald", "z0_macdonald_dir"))
-    files: dict[str, str] = {}
-    iso_rows = []
-    for (i, j), gid in zip(cells, ids):
-        lp = result["lambda_p"][i, j]
-        zh, zmax, zsd = result["zh_mean"][i, j], result["zh_max"][i, j], result["zh_std"][i, j]
-        zd = result[zd_key][i, j]
-        lines = [_UMEP_ANISO_HEADER]
-        for d, th in enumerate(theta):
-            wd = (wfmt % th) if not whole else (wfmt % int(round(th)))
-            lines.append(wd + " " + _UMEP_FMT % (lp, result["lambda_f"][d, i, j], zh, zmax, zsd, zd,
-                                                   result[z0d_key][d, i, j]))
-        files[f"{prefix}_IMPGrid_anisotropic_{gid}.txt"] = "\n".join(lines) + "\n"
-        iso_rows.append("%3d " % int(gid) + _UMEP_FMT % (lp, result["lambda_f_mean"][i, j], zh, zmax, zsd, zd,
-                                                         result[z0_key][i, j]))
-    files[f"{prefix}_IMPGrid_isotropic.txt"] = "\n".join([_UMEP_ISO_HEADER] + iso_rows) + "\n"
-    return files
-
-
-def write_umep_tables(result: dict[str, np.ndarray], params: MorphologyParams, out_dir, cells=None, **kw):
-    """Write :func:`umep_table`'s files into ``out_dir``; returns their paths."""
-    from pathlib import Path
-
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    paths = []
-    for name, text in umep_table(result, params, cells, **kw).items():
-        p = out / name
-        p.write_text(text)
-        paths.append(p)
-    return paths
