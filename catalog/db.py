@@ -40,7 +40,8 @@ CREATE TABLE IF NOT EXISTS files (
     status TEXT NOT NULL,              -- ok | quarantined | removed
     reason TEXT,
     warnings TEXT,
-    added_scan INTEGER, changed_scan INTEGER, seen_scan INTEGER, removed_scan INTEGER
+    added_scan INTEGER, changed_scan INTEGER, seen_scan INTEGER, removed_scan INTEGER,
+    acquired_start REAL, acquired_end REAL, acquired_source TEXT  -- from the header (catalog.scan.acquisition_dates)
 );
 CREATE INDEX IF NOT EXISTS files_status ON files(status);
 CREATE INDEX IF NOT EXISTS files_changed ON files(changed_scan);
@@ -142,8 +143,18 @@ class Catalog:
             self.conn.execute("PRAGMA journal_mode=WAL")
             self.conn.execute("PRAGMA synchronous=NORMAL")
             self.conn.executescript(_SCHEMA)
+            self._migrate()
             self.conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
             self.conn.commit()
+
+    _ADDED_COLUMNS = (("acquired_start", "REAL"), ("acquired_end", "REAL"), ("acquired_source", "TEXT"))
+
+    def _migrate(self):
+        """Columns added since a catalogue was created (NULL until its files are rescanned)."""
+        have = {r[1] for r in self.conn.execute("PRAGMA table_info(files)")}
+        for name, typ in self._ADDED_COLUMNS:
+            if name not in have:
+                self.conn.execute(f"ALTER TABLE files ADD COLUMN {name} {typ}")
 
     def close(self):
         self.conn.close()
@@ -221,7 +232,8 @@ class Catalog:
         row = self.conn.execute("SELECT id, status, fingerprint FROM files WHERE path=?", (rec["path"],)).fetchone()
         cols = ["size", "mtime", "fingerprint", "point_count", "point_format", "version", "scale_x", "scale_y",
                 "scale_z", "offset_x", "offset_y", "offset_z", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax",
-                "is_copc", "crs_wkt", "crs_epsg", "crs_source", "crs_unit", "status", "reason", "warnings"]
+                "is_copc", "crs_wkt", "crs_epsg", "crs_source", "crs_unit", "status", "reason", "warnings",
+                "acquired_start", "acquired_end", "acquired_source"]
         vals = [rec.get(c) for c in cols]
         vals[cols.index("warnings")] = json.dumps(list(rec.get("warnings") or []))
         if row is None:
@@ -304,6 +316,27 @@ class Catalog:
         """Files added, changed, removed or re-assigned in a scan after ``scan_id``."""
         rows = self.conn.execute(f"SELECT {_COLS} FROM files WHERE changed_scan > ? ORDER BY path", (scan_id,))
         return [_record(r) for r in rows]
+
+    def acquisition(self, file_ids: Iterable[int] | None = None) -> dict[int, tuple[float, float, str]]:
+        """file id -> (start, end, source) of the acquisition its header states (Unix times), for the
+        files that state one. Empty for a catalogue opened read-only from before these were recorded."""
+        try:
+            rows = self.conn.execute("SELECT id, acquired_start, acquired_end, acquired_source FROM files "
+                                     "WHERE acquired_start IS NOT NULL").fetchall()
+        except sqlite3.OperationalError:
+            return {}
+        want = None if file_ids is None else set(file_ids)
+        return {i: (a, b, s) for i, a, b, s in rows if want is None or i in want}
+
+    def missing_acquisition(self, paths: Iterable[str]) -> list[str]:
+        """Those of ``paths`` whose acquisition dates were never read (catalogued by an older pointmill)."""
+        want = set(paths)
+        rows = self.conn.execute("SELECT path FROM files WHERE acquired_source IS NULL AND status != 'removed'")
+        return [p for (p,) in rows if p in want]
+
+    def set_acquisition(self, path: str, start: float | None, end: float | None, source: str | None) -> None:
+        self.conn.execute("UPDATE files SET acquired_start=?, acquired_end=?, acquired_source=? WHERE path=?",
+                          (start, end, source, path))
 
     def counts(self) -> dict[str, int]:
         return dict(self.conn.execute("SELECT status, count(*) FROM files GROUP BY status").fetchall())

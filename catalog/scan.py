@@ -66,6 +66,50 @@ def _is_copc(header: laspy.LasHeader) -> bool:
     return any(getattr(v, "user_id", "") == "copc" and getattr(v, "record_id", None) == 1 for v in header.vlrs)
 
 
+# GPS - UTC leap seconds (UTC dates from which each applies), for adjusted standard GPS time
+_LEAPS = ("1981-07-01", "1982-07-01", "1983-07-01", "1985-07-01", "1988-01-01", "1990-01-01", "1991-01-01",
+          "1992-07-01", "1993-07-01", "1994-07-01", "1996-01-01", "1997-07-01", "1999-01-01", "2006-01-01",
+          "2009-01-01", "2012-07-01", "2015-07-01", "2017-01-01")
+_GPS_EPOCH = 315964800.0  # 1980-01-06T00:00:00Z as Unix time
+
+
+def gps_to_unix(adjusted_gps_time: float) -> float:
+    """Unix time (UTC) of an *adjusted standard GPS time* (GPS seconds - 1e9, LAS global encoding bit 0)."""
+    import datetime as dt
+
+    t = _GPS_EPOCH + float(adjusted_gps_time) + 1e9
+    leaps = 0
+    for d in _LEAPS:
+        if t - leaps >= dt.datetime.fromisoformat(d).replace(tzinfo=dt.timezone.utc).timestamp():
+            leaps += 1
+    return t - leaps
+
+
+def acquisition_dates(header) -> tuple[float | None, float | None, str | None]:
+    """(start, end, source) of a file's acquisition, as Unix times, from its header and VLRs only.
+
+    A COPC file with adjusted standard GPS times states its time range (COPC info VLR); other
+    files state the day the file was created (the header's creation year and day), which
+    producers set to the flight's or the processing's day. None when the header says nothing.
+    """
+    import datetime as dt
+
+    try:
+        from laspy.copc import CopcInfoVlr
+
+        info = next((v for v in header.vlrs if isinstance(v, CopcInfoVlr)), None)
+        if info is not None and int(header.global_encoding.gps_time_type) == 1 and info.gps_max >= info.gps_min \
+                and (info.gps_min != 0 or info.gps_max != 0):
+            return gps_to_unix(info.gps_min), gps_to_unix(info.gps_max), "GPS time (COPC info)"
+    except Exception:  # noqa: BLE001 - a malformed COPC info VLR: fall back to the creation date
+        pass
+    day = header.creation_date
+    if day is None or not 1990 <= day.year <= 2200:
+        return None, None, "none"
+    t0 = dt.datetime(day.year, day.month, day.day, tzinfo=dt.timezone.utc).timestamp()
+    return t0, t0 + 86399.0, "LAS header creation date"
+
+
 def read_header_record(path: Path, assume_crs: str | None = None, assigned_crs: str | None = None) -> dict:
     """Everything the catalogue keeps about one file, read from its header and VLRs only.
 
@@ -89,6 +133,7 @@ def read_header_record(path: Path, assume_crs: str | None = None, assigned_crs: 
                 xmax=float(h.maxs[0]), ymax=float(h.maxs[1]), zmax=float(h.maxs[2]),
                 is_copc=int(_is_copc(h)),
             )
+            rec["acquired_start"], rec["acquired_end"], rec["acquired_source"] = acquisition_dates(h)
             fcrs = crs_from_header(h, assume=assume_crs)
     except Exception as exc:  # a bad file never stops a scan
         rec.update(status="quarantined", reason=f"unreadable header: {type(exc).__name__}: {exc}")
@@ -156,6 +201,7 @@ def scan(catalog: Catalog, paths: Iterable[str | Path], *, assume_crs: str | Non
             todo.append(p)
     result.unchanged = len(seen)
     catalog.touch(seen, scan_id)
+    _backfill_acquisition(catalog, seen)
 
     assigned = {r.path: r.assigned_crs for r in catalog.files(status=None) if r.assigned_crs}
     from .vpc import vpc_crs_hints
@@ -194,6 +240,19 @@ def scan(catalog: Catalog, paths: Iterable[str | Path], *, assume_crs: str | Non
     catalog.commit()
     catalog.finish_scan(scan_id, result.counts())
     return result
+
+
+def _backfill_acquisition(catalog: Catalog, paths: list[str]) -> None:
+    """Acquisition dates of unchanged files catalogued before they were recorded (headers only,
+    once; the files are not marked changed, so no incremental job recomputes them)."""
+    missing = catalog.missing_acquisition(paths)
+    for path in missing:
+        try:
+            with laspy.open(path) as reader:
+                dates = acquisition_dates(reader.header)
+        except Exception:  # noqa: BLE001 - unreadable now: it will be rescanned as changed anyway
+            dates = (None, None, "none")
+        catalog.set_acquisition(path, *dates)
 
 
 def _under(path: str, root: str) -> bool:

@@ -88,8 +88,23 @@ def _native_geometry(b2) -> dict:
     return {"type": "Polygon", "coordinates": [[[x0, y0], [x1, y0], [x1, y1], [x0, y1], [x0, y0]]]}
 
 
-def file_item(rec: FileRecord, href: str | None = None) -> pystac.Item:
-    """The STAC item of one catalogued file; ``href`` overrides the data asset's link (default: its path)."""
+def _times(rec: FileRecord, acquired) -> tuple[dt.datetime | None, dict]:
+    """Item datetime and properties: the acquisition the header states, else the file's mtime."""
+    if acquired is not None and acquired[0] is not None:
+        start, end, source = acquired
+        s = dt.datetime.fromtimestamp(start, tz=dt.timezone.utc)
+        e = dt.datetime.fromtimestamp(end, tz=dt.timezone.utc)
+        props = {"pointmill:datetime_source": source}
+        if source == "LAS header creation date":
+            return s, props  # one day: the item's datetime
+        return None, {**props, "start_datetime": s.isoformat(), "end_datetime": e.isoformat()}
+    return dt.datetime.fromtimestamp(rec.mtime or 0.0, tz=dt.timezone.utc), {
+        "pointmill:datetime_source": "file modification time (the header states no date)"}
+
+
+def file_item(rec: FileRecord, href: str | None = None, acquired=None) -> pystac.Item:
+    """The STAC item of one catalogued file; ``href`` overrides the data asset's link (default: its path);
+    ``acquired``: (start, end, source) from :meth:`Catalog.acquisition`, the item's time."""
     crs_text = rec.effective_crs
     if not crs_text:
         raise CatalogError(f"{rec.path}: no CRS, cannot be placed in STAC (assign one first)")
@@ -99,8 +114,8 @@ def file_item(rec: FileRecord, href: str | None = None) -> pystac.Item:
     geom = footprint_lonlat(crs_text, rec.bounds2d)
     ring = np.asarray(geom["coordinates"][0])
     bbox = [float(ring[:, 0].min()), float(ring[:, 1].min()), float(ring[:, 0].max()), float(ring[:, 1].max())]
-    when = dt.datetime.fromtimestamp(rec.mtime or 0.0, tz=dt.timezone.utc)
-    props = {"pointmill:point_format": rec.point_format, "pointmill:las_version": rec.version,
+    when, time_props = _times(rec, acquired)
+    props = {**time_props, "pointmill:point_format": rec.point_format, "pointmill:las_version": rec.version,
              "pointmill:crs_source": "assigned" if rec.assigned_crs else rec.crs_source,
              "pointmill:status": rec.status, "pointmill:size": rec.size}
     if rec.fingerprint:
@@ -133,14 +148,16 @@ def export_stac(catalog: Catalog, out_dir, *, collection_id: str = "pointmill-ca
     """
     out_dir = Path(out_dir)
     items = []
+    acq = catalog.acquisition()
     for st in statuses:
         for rec in catalog.files(st):
             if rec.effective_crs:
-                items.append(file_item(rec))
+                items.append(file_item(rec, acquired=acq.get(rec.id)))
     if not items:
         raise CatalogError(f"catalogue {catalog.path} has no file to export with status {statuses}")
     bboxes = np.array([it.bbox for it in items])
-    times = sorted(it.datetime for it in items)
+    times = sorted(t for it in items for t in (it.datetime, it.common_metadata.start_datetime,
+                                               it.common_metadata.end_datetime) if t is not None)
     extent = pystac.Extent(
         pystac.SpatialExtent([[float(bboxes[:, 0].min()), float(bboxes[:, 1].min()),
                                float(bboxes[:, 2].max()), float(bboxes[:, 3].max())]]),
@@ -171,6 +188,7 @@ def export_vpc(catalog: Catalog, path, statuses=("ok",)) -> int:
     path = Path(path)
     base = path.resolve().parent
     feats = []
+    acq = catalog.acquisition()
     for st in statuses:
         for rec in catalog.files(st):
             if not rec.effective_crs:
@@ -180,6 +198,7 @@ def export_vpc(catalog: Catalog, path, statuses=("ok",)) -> int:
                 href = "./" + rel if not rel.startswith("..") else rec.path
             except ValueError:  # other drive
                 href = rec.path
-            d = file_item(rec, href=href).to_dict(include_self_link=False, transform_hrefs=False)
+            d = file_item(rec, href=href, acquired=acq.get(rec.id)).to_dict(include_self_link=False,
+                                                                           transform_hrefs=False)
             feats.append(vpc_feature(d, href=href, zmin=rec.bounds[2], zmax=rec.bounds[5]))
     return write_vpc(path, feats)

@@ -215,6 +215,7 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
             transforms[src] = tp
             warnings.extend(tp.warnings)
         quarantined = [(r.path, r.reason) for r in catalog.files("quarantined")]
+        acquisition = _acquisition(catalog.acquisition([r.id for r in plan.records]), len(plan.records))
     finally:
         catalog.close()
 
@@ -230,7 +231,8 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         mosaic_id = create_mosaic(spec.output, layout, crs_wkt, mosaic_arrays(layout, spec.products, extra_arrays),
                                   grids=grids, zarr_format=spec.zarr_format,
                                   attrs={"pointmill:spec": spec.model_dump(mode="json"), "pointmill:buffer": buffer,
-                                         **extra_attrs})
+                                         "pointmill:created": _now(), **extra_attrs})
+        _store_acquisition(spec.output, acquisition, merge=spec.mode == "incremental")
     else:
         try:
             mosaic_id = str(read_attrs(spec.output).get("pointmill:mosaic_id", ""))
@@ -260,6 +262,41 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     for w in warnings:
         log.warning(w)
     return PreparedJob(spec, ctx, layout, plan, extras)
+
+
+def _now() -> str:
+    import datetime as dt
+
+    return dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
+
+
+def _acquisition(acq: dict, n_files: int) -> dict | None:
+    """The acquisition period of a job's files (``pointmill:acquisition``), from their headers' dates."""
+    import datetime as dt
+
+    if not acq:
+        return None
+    start = min(a for a, _, _ in acq.values())
+    end = max(b for _, b, _ in acq.values())
+    iso = lambda t: dt.datetime.fromtimestamp(t, tz=dt.timezone.utc).isoformat(timespec="seconds")  # noqa: E731
+    return {"start": iso(start), "end": iso(end), "source": ", ".join(sorted({s for _, _, s in acq.values()})),
+            "files_dated": len(acq), "files": n_files}
+
+
+def _store_acquisition(output: str, acq: dict | None, *, merge: bool) -> None:
+    """Record the acquisition period in the mosaic; an incremental job widens the one it has."""
+    from pointmill.workers.writer import consolidate, open_mosaic_group
+
+    if acq is None:
+        return
+    g = open_mosaic_group(output, "r+")
+    old = g.attrs.get("pointmill:acquisition")
+    if merge and old:
+        acq = {**acq, "start": min(old["start"], acq["start"]), "end": max(old["end"], acq["end"]),
+               "source": ", ".join(sorted(set(old["source"].split(", ")) | set(acq["source"].split(", "))))}
+    if old != acq:
+        g.attrs["pointmill:acquisition"] = acq
+        consolidate(output)
 
 
 def _previous_scan(catalog: Catalog) -> int:
