@@ -57,9 +57,12 @@ def write_vectors(path, geoms, columns: dict[str, np.ndarray], crs_wkt: str, *, 
 
     types = {g.geom_type for g in geoms}
     gtype = "MultiPolygon" if "MultiPolygon" in types else "Polygon"
+    # GeoPackage 1.2: pyogrio's GDAL would write 1.4, which GDAL 3.6 (QGIS 3.22) reads only "partially"
+    options = {"VERSION": "1.2"} if driver == "GPKG" else None
     write(str(path), geometry=shapely.to_wkb(geoms) if len(geoms) else np.zeros(0, dtype=object),
           field_data=[np.asarray(v) for v in columns.values()], fields=list(columns), layer=layer or path.stem,
-          driver=driver, geometry_type=gtype, crs=_crs_arg(crs_wkt), promote_to_multi=gtype == "MultiPolygon")
+          driver=driver, geometry_type=gtype, crs=_crs_arg(crs_wkt), promote_to_multi=gtype == "MultiPolygon",
+          dataset_options=options)
     return path
 
 

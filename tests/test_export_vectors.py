@@ -54,7 +54,9 @@ def _ogrinfo(path):
     exe = shutil.which("ogrinfo")
     if exe is None:
         pytest.skip("ogrinfo (Debian's gdal-bin) is not installed: apt-get install gdal-bin")
-    out = subprocess.run([exe, "-ro", "-so", "-al", str(path)], capture_output=True, text=True, check=True).stdout
+    r = subprocess.run([exe, "-ro", "-so", "-al", str(path)], capture_output=True, text=True, check=True)
+    assert "only be partially supported" not in r.stderr, r.stderr  # a GeoPackage version GDAL 3.6 knows
+    out = r.stdout
     count = int(re.search(r"Feature Count: (\d+)", out).group(1))
     assert re.search(r'ID\["EPSG",%d\]\]' % EPSG, out), out  # the layer's CRS, as GDAL 3.6 reads it
     return count, out

@@ -222,3 +222,45 @@ def test_reader_windows_beyond_the_mosaic(mosaic):
     f = m.read("dtm_filled", window=(0, 5, 0, 5), masked=False)
     assert f.data.dtype == np.uint8 and f.nodata == 255
     assert sorted(m.grids) == ["base", "morphology"] and list(m.directions[:2]) == [0.0, 45.0]
+
+
+_QGIS_SCRIPT = r"""
+import json, os, sys
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+from qgis.core import Qgis, QgsApplication, QgsPointXY, QgsProviderRegistry, QgsRasterLayer
+app = QgsApplication([], False)
+app.initQgis()
+out = {"version": Qgis.QGIS_VERSION, "sublayers": len(QgsProviderRegistry.instance().querySublayers(sys.argv[1]))}
+for name, x, y in json.loads(sys.argv[2]):
+    lyr = QgsRasterLayer(f'ZARR:"{sys.argv[1]}":{name}', name, "gdal")
+    e = lyr.extent()
+    value, ok = lyr.dataProvider().sample(QgsPointXY(x, y), 1)
+    out[name] = {"valid": lyr.isValid(), "crs": lyr.crs().authid(), "size": [lyr.width(), lyr.height()],
+                 "extent": [e.xMinimum(), e.yMinimum(), e.xMaximum(), e.yMaximum()], "value": value if ok else None}
+print(json.dumps(out), flush=True)
+os._exit(0)  # PyQGIS 3.22 may crash while tearing down offscreen
+"""
+
+
+@pytest.mark.slow  # the module's pipeline mosaic takes ~15 s once
+def test_qgis_opens_the_mosaic(mosaic, tmp_path):
+    """Headless PyQGIS (Debian's python3-qgis, QGIS 3.22) lists the mosaic's layers and opens the DTM
+    and λp with their CRS, extent and values."""
+    if not shutil.which("/usr/bin/python3") or subprocess.run(
+            ["/usr/bin/python3", "-c", "import qgis.core"], capture_output=True).returncode != 0:
+        pytest.skip("PyQGIS is not installed (apt-get install python3-qgis)")
+    ds, morph = xr.open_zarr(str(mosaic)), xr.open_zarr(str(mosaic), group="morphology")
+    probes = [("/dtm", float(ds.x[37]), float(ds.y[81])), ("/morphology/lambda_p", float(morph.x[2]), float(morph.y[3]))]
+    script = tmp_path / "q.py"
+    script.write_text(_QGIS_SCRIPT)
+    r = subprocess.run(["/usr/bin/python3", str(script), str(mosaic), json.dumps(probes)], capture_output=True,
+                       text=True, timeout=300, env={"QT_QPA_PLATFORM": "offscreen", "HOME": str(tmp_path),
+                                                    "PATH": "/usr/bin:/bin"})
+    out = json.loads(r.stdout.strip().splitlines()[-1])
+    assert out["sublayers"] > 10, out
+    for (name, _, _), want, (w, h) in zip(probes, (float(ds.dtm[81, 37]), float(morph.lambda_p[3, 2])),
+                                          ((350, 150), (14, 6))):
+        got = out[name]
+        assert got["valid"] and got["crs"] == f"EPSG:{EPSG}" and got["size"] == [w, h], (out["version"], got)
+        np.testing.assert_allclose(got["extent"], AREA)
+        assert got["value"] == pytest.approx(want, rel=1e-6)
