@@ -6,7 +6,8 @@ Each export lives in its own folder under the service's ``exports_dir``, with it
 (``export.json``) beside its files, so records and files outlive a restart; an export that
 was queued or running when the service stopped is recorded as failed, with that reason.
 
-The export itself is :func:`run_export`: the one place that calls the export library.
+The export itself is :func:`run_export`, the one place that calls the export library
+(:func:`service.export.export`).
 """
 from __future__ import annotations
 
@@ -20,6 +21,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from pointmill.catalog.errors import OptionError, PointmillError
@@ -28,7 +30,7 @@ from .machine import JobState
 
 log = logging.getLogger(__name__)
 
-KINDS = ("cog", "footprints", "umep")
+KINDS = ("cog", "footprints", "morphology", "umep", "quicklook")
 STATES = ("queued", "running", "succeeded", "failed")
 
 
@@ -38,19 +40,30 @@ class ExportNotFoundError(PointmillError, LookupError):
 
 
 class ExportRequest(BaseModel):
-    """What to export from the mosaic of job ``job``."""
+    """What to export from the mosaic of job ``job`` (the options of :data:`service.export.EXPORT_KINDS`)."""
 
     model_config = ConfigDict(extra="forbid")
     job: str = Field(..., description="id of a job that succeeded (or ended partial)")
-    kind: Literal["cog", "footprints", "umep"] = Field(
-        "cog", description="cog: one layer as a Cloud-Optimized GeoTIFF (+ STAC item); footprints: building "
-                           "footprints (GeoParquet); umep: UMEP morphometric tables")
-    layer: str | None = Field(None, description="cog: the layer (dsm, dtm, chm, ...); default dtm")
-    level: int = Field(0, ge=0, description="cog: overview level (0 = full resolution)")
+    kind: Literal["cog", "footprints", "morphology", "umep", "quicklook"] = Field(
+        "cog", description="cog: one layer as a Cloud-Optimized GeoTIFF; footprints: building footprints; "
+                           "morphology: the morphology grid as polygons; umep: UMEP tables and their grid layer; "
+                           "quicklook: a PNG")
+    layer: str | None = Field(None, description="cog: any layer, base or morphology grid (default dtm)")
+    level: int = Field(0, ge=0, description="cog, morphology: overview level (0 = full resolution)")
     bbox: list[float] | None = Field(None, min_length=4, max_length=4,
                                      description="cog: xmin, ymin, xmax, ymax in the mosaic CRS (default: all)")
+    direction: float | None = Field(None, description="cog of a per-direction layer: one wind direction (degrees); "
+                                                      "default: one band per direction")
+    filled: Literal["mask", "nodata", "keep"] | None = Field(
+        None, description="cog of the DTM: filled cells as a mask band (default), as nodata, or kept")
+    format: Literal["gpkg", "fgb", "parquet"] = Field(
+        "gpkg", description="footprints, morphology: GeoPackage, FlatGeobuf or GeoParquet; umep: its grid layer")
+    min_area: float | None = Field(None, ge=0, description="footprints: smallest building kept (m², default 4)")
+    simplify: float | None = Field(None, gt=0, description="footprints: outline simplification tolerance (m)")
     method: Literal["kanda", "macdonald"] = Field("kanda", description="umep: roughness method")
-    min_area: float = Field(4.0, ge=0, description="footprints: smallest region kept (m²)")
+    max_size: int | None = Field(None, ge=64, le=10_000, description="quicklook: longest side (px)")
+    title: str | None = Field(None, max_length=200, description="quicklook: title")
+    stac: bool = Field(True, description="cog, footprints, morphology: a STAC item beside the file")
 
 
 @dataclass
@@ -74,48 +87,77 @@ class ExportRecord:
 
 
 # -- the export library, behind one function ------------------------------------------------------------
+def library_call(mosaic, req: ExportRequest, out_dir: Path) -> tuple[str, Path, dict]:
+    """(kind, output path, options) of :func:`service.export.export` for ``req``, checked against the
+    mosaic (``mosaic``: a :class:`~workers.mosaic.Mosaic`): 422 naming the field for what cannot be done."""
+    kind = req.kind
+    if kind == "cog":
+        layer = req.layer or "dtm"
+        if layer not in mosaic.layers:
+            raise OptionError("layer", f"the mosaic has no layer {layer!r} (it has: {', '.join(sorted(mosaic.layers))})")
+        nlev = len(mosaic.levels(layer))
+        if req.level >= nlev:
+            raise OptionError("level", f"layer {layer!r} has levels 0..{nlev - 1}")
+        opts: dict = {"layer": layer, "level": req.level, "stac": req.stac}
+        if req.bbox is not None:
+            x0, y0, x1, y1 = req.bbox
+            if not (x1 > x0 and y1 > y0):
+                raise OptionError("bbox", f"an empty box {req.bbox}: xmin < xmax and ymin < ymax")
+            opts["bbox"] = list(req.bbox)
+        if req.direction is not None:
+            if len(mosaic.layers[layer].dims) != 3:
+                raise OptionError("direction", f"layer {layer!r} has no wind directions")
+            d = np.asarray(mosaic.directions, float)
+            diff = np.abs((d - req.direction + 180.0) % 360.0 - 180.0)
+            if diff.min() > 1e-6:
+                raise OptionError("direction", f"no wind direction {req.direction:g}° (the mosaic has: "
+                                               f"{', '.join(f'{v:g}' for v in d)})")
+            opts["direction"] = int(np.argmin(diff))
+        if req.filled is not None:
+            opts["filled"] = req.filled
+        name = layer + (f"_level{req.level}" if req.level else "") + (
+            f"_{req.direction:g}deg" if req.direction is not None else "")
+        return kind, out_dir / f"{name}.tif", opts
+    if kind == "footprints":
+        if "building_height" not in mosaic.layers:
+            raise OptionError("kind", "the mosaic has no building_height layer: run the job with 'morphology'")
+        opts = {"stac": req.stac}
+        if req.min_area is not None:
+            opts["min_area"] = req.min_area
+        if req.simplify is not None:
+            opts["simplify"] = req.simplify
+        return kind, out_dir / f"footprints.{req.format}", opts
+    if kind in ("morphology", "umep"):
+        if "morphology" not in mosaic.grids:
+            raise OptionError("kind", "the mosaic has no morphology grid: run the job with 'morphology'")
+        if kind == "umep":
+            return kind, out_dir / "umep", {"method": req.method, "grid": req.format}
+        nlev = len(mosaic.grids["morphology"])
+        if req.level >= nlev:
+            raise OptionError("level", f"the morphology grid has levels 0..{nlev - 1}")
+        return kind, out_dir / f"morphology.{req.format}", {"level": req.level, "stac": req.stac}
+    if kind == "quicklook":
+        opts = {k: v for k, v in (("max_size", req.max_size), ("title", req.title)) if v is not None}
+        return kind, out_dir / "quicklook.png", opts
+    raise OptionError("kind", f"unknown export {kind!r}")  # pragma: no cover - the model refuses it
+
+
 def check_export(mosaic: str, req: ExportRequest) -> None:
-    """Refuse, before queuing, what :func:`run_export` cannot do (naming the field)."""
+    """Refuse, before queuing, what the export library would refuse (naming the field)."""
     from pointmill.workers.mosaic import Mosaic
 
-    m = Mosaic.open(mosaic)
-    if req.kind == "cog":
-        layer = req.layer or "dtm"
-        if layer not in m.layers:
-            raise OptionError("layer", f"the mosaic has no layer {layer!r} (it has: {', '.join(sorted(m.layers))})")
-        if m.layers[layer].grid != "base":
-            raise OptionError("layer", f"{layer!r} is on the morphology grid; this export library writes "
-                                       "base-grid layers only")
-        if req.level != 0:
-            raise OptionError("level", "this export library writes full resolution only (level 0)")
-        if req.bbox is not None:
-            raise OptionError("bbox", "this export library writes the whole mosaic only")
-    elif req.kind == "footprints" and "building_height" not in m.layers:
-        raise OptionError("kind", "the mosaic has no building_height layer: run the job with 'morphology'")
-    elif req.kind == "umep" and "lambda_p" not in m.layers:
-        raise OptionError("kind", "the mosaic has no morphology layers: run the job with 'morphology'")
+    library_call(Mosaic.open(mosaic), req, Path("."))
 
 
 def run_export(mosaic: str, req: ExportRequest, out_dir: Path) -> list[Path]:
-    """Write the export into ``out_dir``; returns its files, the main one first."""
-    from argparse import Namespace
+    """Write the export into ``out_dir`` with :func:`service.export.export`; its files, the main one first."""
+    from pointmill.workers.mosaic import Mosaic
 
-    from . import cmd_export
+    from .export import export
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    if req.kind == "cog":
-        layer = req.layer or "dtm"
-        cog = cmd_export.write_cog(mosaic, layer, str(out_dir / f"{layer}.tif"))
-        return [cog, cmd_export.stac_item_for(cog, mosaic, layer)]
-    if req.kind == "footprints":
-        out = out_dir / "footprints.parquet"
-        cmd_export.cmd_footprints(Namespace(mosaic=mosaic, out=str(out), min_area=req.min_area))
-        return [out]
-    if req.kind == "umep":
-        d = out_dir / "umep"
-        cmd_export.cmd_umep(Namespace(mosaic=mosaic, out=str(d), method=req.method))
-        return sorted(d.iterdir())
-    raise OptionError("kind", f"unknown export {req.kind!r}")  # pragma: no cover - the model refuses it
+    kind, out, opts = library_call(Mosaic.open(mosaic), req, out_dir)
+    return [Path(p) for p in export(mosaic, kind, out, **opts)]
 
 
 # -- the runner -----------------------------------------------------------------------------------------------
@@ -185,7 +227,7 @@ class ExportRunner:
         try:
             paths = self.runner(mosaic, req, files_dir)
             rec.files = [{"name": str(Path(p).relative_to(files_dir)), "size": Path(p).stat().st_size}
-                         for p in paths]
+                         for p in paths if Path(p).is_file()]
             rec.state = "succeeded"
         except Exception as exc:  # noqa: BLE001 - recorded, shown by GET /exports/{id}
             log.exception("export %s failed", export_id)

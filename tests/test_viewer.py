@@ -248,19 +248,53 @@ def test_export_a_cog_and_fetch_it(env):
         assert ds.crs.to_epsg() == 25832 and ds.bounds.left == X0 and ds.bounds.top == Y0 + H
         np.testing.assert_array_equal(ds.read(1), t["dtm"])
     item = http.get(e["files"][1]["href"], headers=H_(READ)).json()
-    assert item["type"] == "Feature" and item["assets"]["data"]["href"] == "dtm.tif"
+    assert item["type"] == "Feature" and any(a["href"].endswith("dtm.tif") for a in item["assets"].values())
     assert http.get(f"/exports/{e['id']}/files/../../etc/passwd", headers=H_(READ)).status_code == 404
     assert http.get(f"/exports/{e['id']}/files/nope.tif", headers=H_(READ)).status_code == 404
     listed = http.get("/exports", headers=H_(READ)).json()["exports"]
     assert [x["id"] for x in listed] == [e["id"]]
 
 
+def test_export_any_layer_level_bbox_and_direction(env):
+    """Through the export library: a morphology layer for one wind direction, and a window of an overview."""
+    import rasterio
+
+    from pointmill.workers.mosaic import Mosaic
+
+    http, job, t = env["http"], env["job"], env["truth"]
+    bbox = [X0 + 20.0, Y0 + 30.0, X0 + 80.0, Y0 + 70.0]
+    reqs = {"lf90": {"job": job.id, "kind": "cog", "layer": "lambda_f", "direction": 90},
+            "dtm1": {"job": job.id, "kind": "cog", "layer": "dtm", "level": 1, "bbox": bbox, "filled": "keep"}}
+    ids = {k: http.post("/exports", json=v, headers=H_(SUBMIT)).json()["id"] for k, v in reqs.items()}
+    got = {}
+    for k, eid in ids.items():
+        e = wait_export(http, eid)
+        assert e["state"] == "succeeded", e
+        path = env["tmp"] / f"{k}.tif"
+        path.write_bytes(http.get(f"/exports/{eid}/file", headers=H_(READ)).content)
+        with rasterio.open(path) as ds:
+            got[k] = (ds.read(1), ds.transform, ds.count)
+    lf, tr, count = got["lf90"]
+    assert count == 1 and tr.a == 25.0 and (tr.c, tr.f) == (X0, Y0 + H)
+    np.testing.assert_array_equal(lf, t["lambda_f"][1])
+    d1, tr, _ = got["dtm1"]
+    want = Mosaic.open(str(env["out"])).read("dtm", 1, bbox=bbox)
+    assert tr.a == 2.0 and (tr.c, tr.f) == (want.transform[2], want.transform[5])
+    np.testing.assert_array_equal(d1, want.data)
+    # the level-1 cells are the means of the base cells
+    r0 = int((Y0 + H - want.transform[5]) / 1.0)
+    c0 = int((want.transform[2] - X0) / 1.0)
+    assert d1[0, 0] == pytest.approx(float(np.nanmean(t["dtm"][r0:r0 + 2, c0:c0 + 2])), rel=1e-6)
+
+
 def test_export_requests_are_checked_before_queuing(env):
     http, job, store, out = env["http"], env["job"], env["store"], env["out"]
-    r = http.post("/exports", json={"job": job.id, "kind": "cog", "layer": "lambda_p"}, headers=H_(SUBMIT))
-    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "layer"
-    r = http.post("/exports", json={"job": job.id, "kind": "cog", "layer": "nope"}, headers=H_(SUBMIT))
-    assert r.status_code == 422 and r.json()["errors"][0]["field"] == "layer"
+    for body, field in [({"layer": "nope"}, "layer"), ({"layer": "dtm", "level": 9}, "level"),
+                        ({"layer": "lambda_f", "direction": 45}, "direction"),
+                        ({"layer": "dtm", "direction": 90}, "direction"),
+                        ({"layer": "dtm", "bbox": [X0 + 10, Y0, X0, Y0 + 10]}, "bbox")]:
+        r = http.post("/exports", json={"job": job.id, "kind": "cog", **body}, headers=H_(SUBMIT))
+        assert r.status_code == 422 and r.json()["errors"][0]["field"] == field, (body, r.text)
     r = http.post("/exports", json={"job": job.id, "kind": "tiff"}, headers=H_(SUBMIT))
     assert r.status_code == 422 and "kind" in r.json()["errors"][0]["field"]
     assert http.post("/exports", json={"job": "nojob"}, headers=H_(SUBMIT)).status_code == 404

@@ -307,3 +307,24 @@ def test_viewer_in_headless_chromium(service, driver, tmp_path):
     driver.save_screenshot(str(shot))
     assert shot.stat().st_size > 10_000
     print(f"\nviewer screenshot: {shot}")
+
+    # 6. the same finished job exported through the API: its morphology grid as a GeoPackage
+    import sqlite3
+
+    from pointmill.workers.mosaic import Mosaic
+
+    ops = {"Authorization": f"Bearer {TOKEN}"}
+    r = httpx.post(f"{url}/exports", json={"job": job.id, "kind": "morphology", "format": "gpkg"}, headers=ops)
+    assert r.status_code == 202, r.text
+    eid = r.json()["id"]
+    e = wait_until(lambda: (lambda d: d if d["state"] in ("succeeded", "failed") else None)(
+        httpx.get(f"{url}/exports/{eid}", headers=ops).json()), 120, 0.2, "the export")
+    assert e["state"] == "succeeded", e
+    gpkg = tmp_path / "morphology.gpkg"
+    gpkg.write_bytes(httpx.get(f"{url}/exports/{eid}/file", headers=ops).content)
+    m = Mosaic.open(str(root / "city.zarr"))
+    lp = m.read("lambda_p").data
+    with sqlite3.connect(gpkg) as db:
+        rows = db.execute("SELECT row, col, lambda_p FROM morphology").fetchall()
+    assert rows and all(lp[r, c] == pytest.approx(v) for r, c, v in rows if v is not None)
+    assert {(r, c) for r, c, _ in rows} >= {tuple(rc) for rc in np.argwhere(np.isfinite(lp))}
