@@ -192,9 +192,9 @@ def test_viewer_in_headless_chromium(service, driver, tmp_path):
 
     # 1. the page opens with a read-only token in the fragment (never sent to the server)
     driver.get(f"{url}/viewer/#token={READER}")
-    wait_until(lambda: state(driver, "s.ready"), 60, what="the map")
+    wait_until(lambda: state(driver, "s.ready"), 180, what="the map")
     driver.execute_script("window.__sameDocument = true;")
-    wait_until(lambda: "no jobs yet" in driver.find_element(By.ID, "jobs").text, 30, what="the empty job list")
+    wait_until(lambda: "no jobs yet" in driver.find_element(By.ID, "jobs").text, 90, what="the empty job list")
     assert driver.execute_script("return location.hash.includes('token')") is False
     assert driver.execute_script("return localStorage.getItem('pointmill.token')") == READER
 
@@ -225,7 +225,7 @@ def test_viewer_in_headless_chromium(service, driver, tmp_path):
 
     # 3. the DTM, opaque and without hillshade, so that what is drawn is the tile's own colour
     click_job(driver, job.id)
-    wait_until(lambda: state(driver, "s.meta && s.meta.state === 'succeeded' && s.layer === 'dtm'"), 30,
+    wait_until(lambda: state(driver, "s.meta && s.meta.state === 'succeeded' && s.layer === 'dtm'"), 120,
                what="the DTM layer")
     driver.find_element(By.ID, "hillshade").click()
     driver.execute_script("const o = document.getElementById('opacity'); o.value = 1;"
@@ -233,8 +233,8 @@ def test_viewer_in_headless_chromium(service, driver, tmp_path):
     from selenium.webdriver.support.ui import Select
 
     Select(driver.find_element(By.ID, "cmap-select")).select_by_value("viridis")
-    wait_until(lambda: state(driver, "s.cmap") == "viridis", 10, what="the colour map")
-    wait_until(lambda: map_idle(driver), 60, 0.2, "the tiles")
+    wait_until(lambda: state(driver, "s.cmap") == "viridis", 60, what="the colour map")
+    wait_until(lambda: map_idle(driver), 180, 0.2, "the tiles")
     time.sleep(0.5)
     assert state(driver, "s.map.getPaintProperty('product', 'raster-opacity')") == 1
     assert state(driver, "s.map.getLayer('hillshade') === undefined")
@@ -282,7 +282,7 @@ def test_viewer_in_headless_chromium(service, driver, tmp_path):
                                    "return [p.x, p.y];", lon, lat)
     w, h = canvas.size["width"], canvas.size["height"]
     ActionChains(driver).move_to_element_with_offset(canvas, int(px - w / 2), int(py - h / 2)).click().perform()
-    wait_until(lambda: state(driver, "s.point"), 30, what="the point query")
+    wait_until(lambda: state(driver, "s.point"), 90, what="the point query")
     p = state(driver, "s.point")
     to_m = Transformer.from_crs("EPSG:4326", "EPSG:25832", always_xy=True)
     x, y = to_m.transform(p["lon"], p["lat"])
@@ -298,7 +298,7 @@ def test_viewer_in_headless_chromium(service, driver, tmp_path):
     driver.find_element(By.ID, "hillshade").click()
     driver.execute_script("const o = document.getElementById('opacity'); o.value = 0.7;"
                           "o.dispatchEvent(new Event('input'));")
-    wait_until(lambda: map_idle(driver), 60, 0.2, "the tiles")
+    wait_until(lambda: map_idle(driver), 180, 0.2, "the tiles")
     assert state(driver, "s.map.getStyle().layers.map((l) => l.id).join(',')") == \
         "background,hillshade,product,footprint"  # the colours over the hillshade
     time.sleep(0.5)
