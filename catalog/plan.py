@@ -135,6 +135,7 @@ class Plan:
         self.records = records
         self.layout = layout
         self.buffer = float(buffer)
+        self._boxes = np.asarray(boxes, np.float64).reshape(-1, 4)
         ok = np.isfinite(boxes).all(axis=1)
         fi = np.nonzero(ok)[0]
         ti0, tj0, nx, ny = _tile_ranges(boxes[ok], layout, self.buffer)
@@ -162,12 +163,57 @@ class Plan:
         order = np.lexsort((file_idx, tile_id))
         self._tile_id = tile_id[order]
         self._file_idx = file_idx[order]
-        if len(self._tile_id):
-            starts = np.r_[0, np.nonzero(np.diff(self._tile_id))[0] + 1]
-        else:
-            starts = np.zeros(0, np.int64)
-        self._starts = starts
         self._width = width
+        self._index()
+
+    def _index(self):
+        if len(self._tile_id):
+            self._starts = np.r_[0, np.nonzero(np.diff(self._tile_id))[0] + 1]
+        else:
+            self._starts = np.zeros(0, np.int64)
+
+    def _tile_ij(self, tile_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return self.layout.ti0 + tile_ids % self._width, self.layout.tj0 + tile_ids // self._width
+
+    def keep_meeting(self, geom, block: int = 100_000) -> None:
+        """Keep only the chunks whose tile meets ``geom`` (a shapely geometry in the mosaic CRS).
+
+        Vectorised over the planned tiles, a block at a time: a polygon over a national layout
+        costs the chunks it plans, never one object per tile of its bounding box.
+        """
+        import shapely
+
+        shapely.prepare(geom)
+        ids = self._tile_id[self._starts]
+        keep = np.zeros(len(ids), bool)
+        t = self.layout.grid.tile
+        for s in range(0, len(ids), block):
+            ti, tj = self._tile_ij(ids[s:s + block])
+            boxes = shapely.box(ti * t, tj * t, (ti + 1) * t, (tj + 1) * t)
+            keep[s:s + block] = shapely.intersects(geom, boxes)
+        sel = np.isin(self._tile_id, ids[keep])
+        self._tile_id, self._file_idx = self._tile_id[sel], self._file_idx[sel]
+        self._index()
+
+    def max_points(self) -> tuple[float, str | None]:
+        """The most points any chunk reads, estimated from each file's point count spread evenly over
+        its box (mosaic CRS), and that chunk's key; (0, None) for a plan without files."""
+        sel = self._file_idx >= 0
+        if not sel.any():
+            return 0.0, None
+        tid, fi = self._tile_id[sel], self._file_idx[sel]
+        ti, tj = self._tile_ij(tid)
+        t, b = self.layout.grid.tile, self.buffer
+        fb = self._boxes[fi]
+        w = np.clip(np.minimum(fb[:, 2], (ti + 1) * t + b) - np.maximum(fb[:, 0], ti * t - b), 0, None)
+        h = np.clip(np.minimum(fb[:, 3], (tj + 1) * t + b) - np.maximum(fb[:, 1], tj * t - b), 0, None)
+        area = (fb[:, 2] - fb[:, 0]) * (fb[:, 3] - fb[:, 1])
+        frac = np.where(area > 0, (w * h) / np.where(area > 0, area, 1.0), 1.0)
+        counts = np.array([max(0, r.point_count or 0) for r in self.records], np.float64)
+        pts = np.bincount(np.searchsorted(np.unique(tid), tid), weights=counts[fi] * np.clip(frac, 0, 1))
+        k = int(np.argmax(pts))
+        kti, ktj = self._tile_ij(np.unique(tid)[k:k + 1])
+        return float(pts[k]), f"t_{int(kti[0])}_{int(ktj[0])}"
 
     @staticmethod
     def _tile_ids(tiles, layout: MosaicLayout, width: int) -> np.ndarray:

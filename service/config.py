@@ -5,9 +5,14 @@ Priority, highest first: keyword arguments, environment variables (``POINTMILL_P
 or ``POINTMILL_CONFIG``), the defaults below. The config file holds the same keys at its
 top level, plus ``[[tokens]]`` and ``[[schedules]]`` tables::
 
-    store = "/var/lib/pointmill/service.sqlite"
+    store = "/var/lib/pointmill/service.sqlite"   # or "postgresql://user@host/db"
     scheduler = "tcp://dask-scheduler:8786"
     port = 8000
+    input_roots = ["/data/lidar"]        # catalogues, LiDAR files and grids are read only under these
+    output_roots = ["/data/mosaics"]     # mosaics are written only under these
+
+    [limits]
+    max_area = 1e12                      # m²
 
     [[tokens]]
     name = "ci"
@@ -33,10 +38,27 @@ from pydantic import Field, ValidationError
 from pydantic_settings import BaseSettings, InitSettingsSource, SettingsConfigDict
 
 from .auth import TokenEntry, load_tokens_file
+from .confine import Roots, default_root
 from .schedules import ScheduleSpec
-from .spec import SpecError, errors_of
+from .spec import Limits, SpecError, errors_of
 
 _FILE_VALUES: contextvars.ContextVar[dict] = contextvars.ContextVar("pointmill_config_file_values", default={})
+
+
+class ServiceLimits(Limits):
+    """The service's limits: tighter defaults than the library's (:data:`service.spec.LIBRARY_LIMITS`).
+
+    Enough for a national job (10^6 km², 4·10^12 cells: France at 0.4 m) on tiles a worker can hold.
+    """
+
+    max_area: float = Field(1e12, gt=0, description="largest area (m², of the job's bounding box)")
+    max_cells: float = Field(4e12, gt=0, description="most raster cells per job (the mosaic's shape)")
+    max_tile: float = Field(10_000.0, gt=0, description="largest tile (m)")
+    min_cell: float = Field(0.05, gt=0, description="smallest cell (m)")
+    max_cell: float = Field(1000.0, gt=0, description="largest cell (m)")
+    max_tile_cells: int = Field(10_000, ge=1, description="most cells along a tile's side (tile / cell)")
+    max_points_per_chunk: float = Field(2e8, gt=0, description=(
+        "most points one chunk (tile + buffer) may read, estimated from the catalogue's point densities"))
 
 
 class Settings(BaseSettings):
@@ -59,11 +81,23 @@ class Settings(BaseSettings):
     schedules: list[ScheduleSpec] = Field(default_factory=list, description="cron schedules (config file)")
     misfire_grace: float = Field(60.0, ge=0, description="a run this late (s) is on time; later it was missed")
     log_level: str = Field("info", description="uvicorn log level")
+    input_roots: list[str] = Field(default_factory=lambda: [default_root()], description=(
+        "folders (or URL prefixes) under which job catalogues, their LiDAR files and grid_dir must lie; "
+        "default: the folder the service was started in"))
+    output_roots: list[str] = Field(default_factory=lambda: [default_root()], description=(
+        "folders (or URL prefixes) under which mosaics may be written; default: the folder the service was "
+        "started in"))
+    dashboard: bool = Field(False, description="serve the Dask dashboard of the service's own LocalCluster")
+    dashboard_port: int = Field(8787, ge=0, le=65535, description="its port, on the service's host address")
+    limits: ServiceLimits = Field(default_factory=ServiceLimits, description="largest job accepted")
 
     @classmethod
     def settings_customise_sources(cls, settings_cls, init_settings, env_settings, dotenv_settings,
                                    file_secret_settings):
         return (init_settings, env_settings, InitSettingsSource(settings_cls, init_kwargs=_FILE_VALUES.get()))
+
+    def roots(self) -> Roots:
+        return Roots.of(self.input_roots, self.output_roots)
 
     def all_tokens(self) -> list[TokenEntry]:
         out = list(self.tokens)
@@ -89,6 +123,9 @@ def read_config_file(path: str | Path) -> dict[str, Any]:
     for key in ("store", "tokens_file"):
         if isinstance(data.get(key), str):
             data[key] = rel(data[key])
+    for key in ("input_roots", "output_roots"):
+        if isinstance(data.get(key), list):
+            data[key] = [rel(x) if isinstance(x, str) else x for x in data[key]]
     for s in data.get("schedules", []) or []:
         if isinstance(s, dict) and isinstance(s.get("job"), str):
             s["job"] = rel(s["job"])

@@ -50,6 +50,7 @@ def run_demo(out: str | None = None, seed: int = 0, n_workers: int | None = None
           f"{len(scene.buildings)} buildings, {len(scene.trees)} trees ({time.perf_counter() - t0:.1f} s) "
           f"in {work / 'tiles'}")
     spec = spec_from_inputs([str(work / "tiles")], str(work / "city.zarr"), cell=1.0, tile=400.0)
+    spec = spec.model_copy(update={"mode": "replace"})  # a rerun in the same --out makes the city anew
     t1 = time.perf_counter()
     report = execute(spec, n_workers=n_workers)
     wall = time.perf_counter() - t1

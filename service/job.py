@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Iterator
 
 from pointmill.catalog.db import Catalog
@@ -15,7 +16,7 @@ from pointmill.catalog.errors import CatalogError
 from pointmill.catalog.grid import MosaicLayout, TileGrid
 from pointmill.catalog.plan import ChunkTask, Plan, catalog_extent, plan_chunks
 
-from .spec import JobSpec, SpecError
+from .spec import LIBRARY_LIMITS, JobSpec, Limits, SpecError
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +28,7 @@ class PreparedJob:
     layout: MosaicLayout
     plan: Plan
     report_extras: dict = field(default_factory=dict)
+    record: "object | None" = None  # service.modes.MosaicRecord: the mosaic's done tiles
 
     @property
     def total(self) -> int:
@@ -41,7 +43,7 @@ def _area_bbox_and_tiles(spec: JobSpec, catalog: Catalog, grid: TileGrid):
         return catalog_extent(catalog, spec.crs), None
     if isinstance(spec.area, list):
         return tuple(spec.area), None
-    from shapely.geometry import box, shape
+    from shapely.geometry import shape
 
     geom = shape(spec.area)
     area_crs = spec.area.get("crs") if isinstance(spec.area.get("crs"), str) else None
@@ -51,9 +53,7 @@ def _area_bbox_and_tiles(spec: JobSpec, catalog: Catalog, grid: TileGrid):
 
         tr = Transformer.from_crs(area_crs, spec.crs, always_xy=True)
         geom = transform(tr.transform, geom)
-    layout = MosaicLayout.covering(grid, geom.bounds)
-    tiles = {(ti, tj) for ti, tj in layout.tiles() if box(*grid.tile_bounds(ti, tj)).intersects(geom)}
-    return geom.bounds, tiles
+    return geom.bounds, geom  # the plan keeps the tiles that meet the polygon (Plan.keep_meeting)
 
 
 def affected_tiles(catalog: Catalog, layout: MosaicLayout, crs: str, buffer: float, since_scan: int
@@ -74,62 +74,62 @@ def affected_tiles(catalog: Catalog, layout: MosaicLayout, crs: str, buffer: flo
 
 
 def _existing_layout(spec: JobSpec, grid: TileGrid, layout: MosaicLayout | None, bbox) -> MosaicLayout | None:
-    """Incremental jobs: the layout of the mosaic being updated (None when it does not exist yet).
+    """Incremental and resumed jobs: the layout of the mosaic being updated (None when it does not exist yet).
 
-    An incremental update keeps the mosaic's grid. Without an explicit ``area`` the catalogue's
-    extent may have moved since the mosaic was made (files added or removed at its edges): the
-    mosaic's own layout is kept, and data outside it is left out with a warning. An explicit
-    ``area``, ``tile`` or ``cell`` that gives another grid is refused, naming the fields, and so
-    are processing options other than those the mosaic was made with. ``layout`` is None when
-    the catalogue holds no usable file any more.
+    Both keep the mosaic's grid, its CRS and every processing option it was made with (or
+    they would not equal a full rebuild): another value is refused, naming the fields. An
+    incremental job without an explicit ``area`` keeps the mosaic's layout when the
+    catalogue's extent moved since (data outside it is left out with a warning); a resumed
+    job finishes the same job, so any other layout is refused. ``layout`` is None when the
+    catalogue holds no usable file any more.
     """
-    from pathlib import Path
+    from .modes import option_mismatches, output_state
 
-    if not Path(spec.output).exists():
+    if output_state(spec.output) == "absent":
         return None
     import zarr
 
+    what = "an incremental update" if spec.mode == "incremental" else "a resumed job"
     try:
         attrs = dict(zarr.open_group(spec.output, mode="r").attrs)
     except Exception as exc:
-        raise SpecError([("output", f"mode = 'incremental' updates an existing mosaic, but {spec.output} cannot be "
-                                    f"opened as one: {exc}")]) from None
+        raise SpecError([("output", f"mode = '{spec.mode}' writes into an existing mosaic, but {spec.output} cannot "
+                                    f"be opened as one: {exc}")]) from None
     old = attrs.get("pointmill:layout")
     if not old:
         raise SpecError([("output", f"{spec.output} is not a pointmill mosaic (no pointmill:layout attribute)")])
+    fresh = "run mode = 'replace' to rebuild it, or mode = 'full' into a new output"
     errors = []
     if float(old["tile"]) != spec.tile:
-        errors.append(("tile", f"the mosaic {spec.output} has {old['tile']:g} m tiles; an incremental update "
+        errors.append(("tile", f"the mosaic {spec.output} has {old['tile']:g} m tiles; {what} "
                                f"keeps them (got {spec.tile:g})"))
     if float(old["cell"]) != spec.cell:
-        errors.append(("cell", f"the mosaic {spec.output} has {old['cell']:g} m cells; an incremental update "
+        errors.append(("cell", f"the mosaic {spec.output} has {old['cell']:g} m cells; {what} "
                                f"keeps them (got {spec.cell:g})"))
-    # the processing options must be those the mosaic was made with, or it would not equal a full rebuild
     made = attrs.get("pointmill:spec") or {}
-    now = spec.model_dump(mode="json")
     if "crs" in made and not _same_crs(made["crs"], spec.crs):
-        errors.append(("crs", f"the mosaic {spec.output} is in {made['crs']}; an incremental update keeps its CRS "
+        errors.append(("crs", f"the mosaic {spec.output} is in {made['crs']}; {what} keeps its CRS "
                               f"(got {spec.crs})"))
-    for key in ("products", "ground", "noise", "dsm", "dtm", "morphology", "grid_dir"):
-        if key in made and made[key] != now.get(key):
-            errors.append((key, f"the mosaic {spec.output} was made with {key} = {made[key]!r}; an incremental "
-                                f"update must use the same (got {now.get(key)!r}); run mode = 'full' into a new output"))
+    for key, was, now in option_mismatches(made, spec):
+        errors.append((key, f"the mosaic {spec.output} was made with {key} = {was!r}; {what} "
+                            f"must use the same (got {now!r}); {fresh}"))
     if "pointmill:buffer" in attrs and float(attrs["pointmill:buffer"]) != spec.effective_buffer():
         errors.append(("buffer", f"the mosaic {spec.output} was made with a {float(attrs['pointmill:buffer']):g} m "
                                  f"buffer; this job's is {spec.effective_buffer():g} m"))
     existing = MosaicLayout(grid, *(int(v) for v in old["tiles"]))
     if not errors and layout is not None and existing != layout:
-        if spec.area is not None:
-            errors.append(("area", f"the area gives tiles {[layout.ti0, layout.tj0, layout.ti1, layout.tj1]} but the "
-                                   f"mosaic {spec.output} has tiles {list(old['tiles'])} ({list(existing.bounds)}); "
-                                   f"an incremental update keeps the mosaic's layout: give its area, or run "
-                                   f"mode = 'full' into a new output"))
+        if spec.area is not None or spec.mode == "resume":
+            field = "area" if spec.area is not None else "catalog"
+            errors.append((field, f"the {'area' if spec.area is not None else 'catalogue now'} gives tiles "
+                                  f"{[layout.ti0, layout.tj0, layout.ti1, layout.tj1]} but the mosaic {spec.output} "
+                                  f"has tiles {list(old['tiles'])} ({list(existing.bounds)}); {what} keeps the "
+                                  f"mosaic's layout: give its area, or {fresh}"))
         else:
             eb = existing.bounds
             if bbox[0] < eb[0] or bbox[1] < eb[1] or bbox[2] > eb[2] or bbox[3] > eb[3]:
                 log.warning("the catalogue now extends to %s, beyond the mosaic %s (%s): an incremental update "
-                            "keeps the mosaic's layout, so data outside it is left out; run mode = 'full' into a new "
-                            "output to grow it", [round(v, 3) for v in bbox], spec.output, list(eb))
+                            "keeps the mosaic's layout, so data outside it is left out; run mode = 'replace' to "
+                            "grow it", [round(v, 3) for v in bbox], spec.output, list(eb))
     if errors:
         raise SpecError(errors)
     return existing
@@ -144,15 +144,27 @@ def _same_crs(a: str, b: str) -> bool:
         return a == b
 
 
-def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tuple[int, int]] | None = None
-                ) -> PreparedJob:
-    """Validate ``spec`` against its catalogue and get everything ready to run."""
+def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tuple[int, int]] | None = None,
+                limits: Limits | None = None, check_files=None) -> PreparedJob:
+    """Validate ``spec`` against its catalogue, its ``mode`` and ``limits`` (default: the library's,
+    :data:`service.spec.LIBRARY_LIMITS`) and get everything ready to run.
+
+    With ``create_output`` the mosaic is created (``mode = 'replace'``: deleted first, once
+    everything else has been checked) and its record of done tiles opened; without, nothing
+    is written (``pointmill plan``). ``check_files`` is called with the paths of the files the
+    plan reads, before anything is written (the service refuses files outside its roots).
+    """
     from pyproj import CRS
 
     from pointmill.catalog.transform import plan_transform
     from pointmill.workers.pipeline import JobContext
     from pointmill.workers.writer import create_mosaic, mosaic_arrays
 
+    from .modes import MosaicRecord, check_mode, replace_output, spec_hash
+
+    limits = limits or LIBRARY_LIMITS
+    spec.check_limits(limits)
+    state = check_mode(spec) if create_output else None
     grid = TileGrid(spec.tile, spec.cell)
     try:
         catalog = Catalog(spec.catalog, readonly=True)
@@ -160,35 +172,53 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         raise SpecError([("catalog", str(exc))]) from None
     try:
         try:
-            bbox, tiles = _area_bbox_and_tiles(spec, catalog, grid)
+            bbox, geom = _area_bbox_and_tiles(spec, catalog, grid)
         except CatalogError:
             if spec.mode != "incremental" or spec.area is not None:
                 raise
-            bbox, tiles = None, None  # every file is gone: the mosaic's own layout is updated (to NaN)
+            bbox, geom = None, None  # every file is gone: the mosaic's own layout is updated (to NaN)
+        if bbox is not None:
+            errors = limits.check_extent(bbox, spec.tile, spec.cell, field="area" if spec.area is not None else "catalog")
+            if errors:
+                raise SpecError(errors)
         layout = MosaicLayout.covering(grid, bbox) if bbox is not None else None
         buffer = spec.effective_buffer()
-        empty_tiles = None
+        tiles = empty_tiles = None
         incremental = None
+        existing = _existing_layout(spec, grid, layout, bbox) if spec.mode in ("incremental", "resume") else None
         if spec.mode == "incremental":
             # only the tiles around changed files, in the layout of the mosaic being updated; tiles
             # left without any file are planned as zero-file chunks, which write NaN over stale cells
-            existing = _existing_layout(spec, grid, layout, bbox)
             if existing is not None:
                 layout = existing
             elif create_output or layout is None:
                 raise SpecError([("mode", f"mode = 'incremental' updates an existing mosaic, and {spec.output} "
                                           f"does not exist; run the job with mode = 'full' first")])
             since = spec.changed_since if spec.changed_since is not None else _previous_scan(catalog)
-            inc = affected_tiles(catalog, layout, spec.crs, buffer, since)
-            tiles = inc if tiles is None else tiles & inc
+            tiles = affected_tiles(catalog, layout, spec.crs, buffer, since)
             empty_tiles = tiles
             incremental = {"changed_since": since, "affected_tiles": len(tiles)}
+        record = None
+        if spec.mode == "resume" and existing is not None and create_output:
+            # tiles recorded as done that no file feeds any more are planned too (written empty),
+            # so that a resumed job equals a full one even after files were removed
+            record = MosaicRecord.ensure(spec.output, [layout.ti0, layout.tj0, layout.ti1, layout.tj1],
+                                         spec_hash(spec))
+            empty_tiles = record.marked() or None
         if only_tiles is not None:
             tiles = only_tiles if tiles is None else tiles & only_tiles
         plan = plan_chunks(catalog, layout, spec.crs, buffer, only_tiles=tiles, empty_tiles=empty_tiles)
-        if plan.total == 0 and spec.mode == "full":
+        if geom is not None:
+            plan.keep_meeting(geom)
+        if plan.total == 0 and spec.mode in ("full", "replace", "resume"):
             raise SpecError([("area", f"the area {list(map(float, bbox))} holds no usable file of the catalogue "
                                       f"{spec.catalog}")])
+        if check_files is not None:
+            check_files([r.path for r in plan.records])
+        points, where = plan.max_points()
+        errors = limits.check_points(points, where)
+        if errors:
+            raise SpecError(errors)
         crs_wkt = CRS.from_user_input(spec.crs).to_wkt("WKT2_2019")
         # every source CRS's operation is chosen (and refused when a grid is missing) now
         transforms = {}
@@ -216,6 +246,10 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         helmert=tuple((src, h) for src in transforms if (h := spec.helmert_for(src)) is not None),
     )
     if create_output:
+        if spec.mode == "replace" and state == "mosaic":
+            replace_output(spec.output)
+        elif state == "absent" and "://" not in spec.output and Path(spec.output).is_dir():
+            Path(spec.output).rmdir()  # an empty folder: the mosaic takes its place
         extra_arrays, extra_coords, extra_attrs = [], {}, {}
         if "morphology" in spec.products:
             from pointmill.workers.morphology_stage import morphology_arrays
@@ -225,20 +259,25 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
                       extra_coords=extra_coords,
                       attrs={"pointmill:spec": spec.model_dump(mode="json"), "pointmill:buffer": buffer,
                              **extra_attrs})
+        if record is None:
+            record = MosaicRecord.ensure(spec.output, [layout.ti0, layout.tj0, layout.ti1, layout.tj1],
+                                         spec_hash(spec))
     extras = {
         "layout": {"tiles": [layout.ti0, layout.tj0, layout.ti1, layout.tj1], "shape": list(layout.shape),
                    "bounds": list(layout.bounds)},
         "buffer": buffer,
+        "mode": spec.mode,
         "transforms": {src[:80]: {"description": tp.description, "accuracy_m": tp.accuracy, "noop": tp.noop,
                                   "vertical": tp.vertical} for src, tp in transforms.items()},
         "warnings": warnings,
         "quarantined_files": quarantined,
+        "max_points_per_chunk": {"estimate": round(points), "chunk": where},
     }
     if incremental is not None:
         extras["incremental"] = incremental
     for w in warnings:
         log.warning(w)
-    return PreparedJob(spec, ctx, layout, plan, extras)
+    return PreparedJob(spec, ctx, layout, plan, extras, record=record)
 
 
 def _previous_scan(catalog: Catalog) -> int:

@@ -13,13 +13,18 @@ log = logging.getLogger(__name__)
 
 
 def run(spec, *, scheduler=None, client=None, n_workers=None, progress=None, report_path=None, prepared=None,
-        **runner_options):
+        limits=None, ledger=None, **runner_options):
     """Prepare and run ``spec`` (a :class:`~pointmill.service.spec.JobSpec`, a dict or a job file path).
 
+    ``spec.mode`` says what happens to an existing output (see :mod:`service.modes`): ``full``
+    refuses it, ``resume`` skips the tiles it holds as done from the same inputs,
+    ``incremental`` recomputes the changed tiles, ``replace`` recreates it. ``limits``
+    (:class:`~pointmill.service.spec.Limits`) defaults to the library's generous ones.
     Returns the :class:`~pointmill.service.runner.JobReport`; the report is also stored in the
     mosaic's ``pointmill:report`` attribute and, with ``report_path``, written as JSON.
     """
     from .job import prepare_job
+    from .modes import with_mosaic_record
     from .runner import run_job
     from .spec import JobSpec
 
@@ -29,9 +34,9 @@ def run(spec, *, scheduler=None, client=None, n_workers=None, progress=None, rep
         spec = JobSpec.parse(spec)
     t0 = time.perf_counter()
     if prepared is None:
-        prepared = prepare_job(spec)
+        prepared = prepare_job(spec, limits=limits)
     report = run_job(spec, prepared=prepared, scheduler=scheduler, client=client, n_workers=n_workers,
-                     progress=progress, **runner_options)
+                     progress=progress, ledger=with_mosaic_record(prepared, ledger), **runner_options)
     report.elapsed = report.elapsed or (time.perf_counter() - t0)
     d = report.to_dict()
     save_report(spec.output, d)

@@ -25,13 +25,16 @@ from .store import JobRecord, Store, open_store
 log = logging.getLogger(__name__)
 
 
-def check_against_catalog(spec: JobSpec) -> None:
+def check_against_catalog(spec: JobSpec, limits=None) -> None:
     """Cheap checks that need the catalogue (run at submission, before any work).
 
-    Raises :class:`SpecError` naming ``catalog`` (missing, unreadable) or ``area`` (outside
-    every usable file of the catalogue). The full planning happens when the job runs.
+    Raises :class:`SpecError` naming ``catalog`` (missing, not a pointmill catalogue,
+    unreadable), ``area`` (outside every usable file of the catalogue, or with no area: the
+    catalogue's extent over ``limits``) or ``tile`` (a chunk would read more points than
+    ``limits`` allow, from the files' point densities). The full planning happens when the
+    job runs.
     """
-    from pyproj import Transformer
+    import sqlite3
 
     from pointmill.catalog.db import Catalog
     from pointmill.catalog.errors import CatalogError
@@ -40,13 +43,37 @@ def check_against_catalog(spec: JobSpec) -> None:
         cat = Catalog(spec.catalog, readonly=True)
     except CatalogError as exc:
         raise SpecError([("catalog", str(exc))]) from None
-    except Exception as exc:  # noqa: BLE001 - not an SQLite file, permissions...
-        raise SpecError([("catalog", f"cannot open catalogue {spec.catalog}: {exc}")]) from None
+    except Exception as exc:  # noqa: BLE001 - permissions...
+        raise SpecError([("catalog", f"cannot open catalogue {spec.catalog}: {type(exc).__name__}")]) from None
     try:
-        if spec.area is None:
-            if not any(True for _ in cat.files("ok")):
-                raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
-            return
+        _check_catalog(cat, spec, limits)
+    except sqlite3.DatabaseError as exc:  # not SQLite, or SQLite without the catalogue's tables
+        raise SpecError([("catalog", f"{spec.catalog} is not a pointmill catalogue ({exc}); make one with "
+                                     f"'pointmill catalog scan'")]) from None
+    finally:
+        cat.close()
+
+
+def _check_catalog(cat, spec: JobSpec, limits) -> None:
+    import numpy as np
+    from pyproj import Transformer
+
+    from pointmill.catalog.errors import CatalogError
+    from pointmill.catalog.plan import catalog_extent, file_boxes_in
+
+    if spec.area is None:
+        if not any(True for _ in cat.files("ok")):
+            raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
+        if limits is not None:
+            try:
+                bbox = catalog_extent(cat, spec.crs)
+            except CatalogError as exc:
+                raise SpecError([("catalog", str(exc))]) from None
+            errors = limits.check_extent(bbox, spec.tile, spec.cell, field="catalog")
+            if errors:
+                raise SpecError(errors)
+        ids = None
+    else:
         if isinstance(spec.area, list):
             bbox, crs = spec.area, spec.crs
         else:
@@ -59,11 +86,31 @@ def check_against_catalog(spec: JobSpec) -> None:
             lonlat = tr.transform_bounds(*bbox, densify_pts=21)
         except Exception as exc:  # noqa: BLE001
             raise SpecError([("area", f"cannot place the area {list(bbox)} ({crs}) on the globe: {exc}")]) from None
-        if not cat.query_lonlat(lonlat):
+        if not all(np.isfinite(lonlat)):
+            raise SpecError([("area", f"the area {list(map(float, bbox))} ({crs}) lies outside the CRS's domain")])
+        ids = cat.query_lonlat(lonlat)
+        if not ids:
             raise SpecError([("area", f"the area {list(map(float, bbox))} lies outside every usable file of the "
                                       f"catalogue {spec.catalog}")])
-    finally:
-        cat.close()
+    if limits is None:
+        return
+    # the densest file, spread evenly over its box, over one buffered chunk
+    records = [r for r in (cat.files("ok") if ids is None else (cat.get(i) for i in ids)) if r.point_count]
+    if not records:
+        return
+    boxes = file_boxes_in(records, spec.crs)
+    area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    counts = np.array([r.point_count for r in records], np.float64)
+    ok = np.isfinite(area) & (area > 0)
+    if not ok.any():
+        return
+    density = np.where(ok, counts / np.where(ok, area, 1.0), 0.0)
+    k = int(np.argmax(density))
+    side = spec.tile + 2 * spec.effective_buffer()
+    points = min(float(density[k]) * side * side, float(counts.sum()))
+    errors = limits.check_points(points, f"{density[k]:.1f} points/m² in {records[k].path}")
+    if errors:
+        raise SpecError(errors)
 
 
 class Service:
@@ -75,12 +122,14 @@ class Service:
         self.settings = settings
         self.store = store if store is not None else open_store(settings.store)
         self.auth = Authenticator(settings.all_tokens())
+        self.roots = settings.roots()
+        self.limits = settings.limits
         self._client = client
         self._own_cluster = None
         self._client_lock = threading.Lock()
         self.clock = clock
-        self.checker = checker if checker is not None else check_against_catalog
-        self.prepare = prepare
+        self.checker = checker if checker is not None else (lambda spec: check_against_catalog(spec, self.limits))
+        self.prepare = prepare if prepare is not None else self.prepare_confined
         self.chunk_fn = chunk_fn
         self._cancel: dict[str, threading.Event] = {}
         self._lock = threading.Lock()
@@ -94,11 +143,28 @@ class Service:
 
     # -- submissions -------------------------------------------------------------------------
     def validate(self, data: dict) -> JobSpec:
+        """The spec, its paths resolved and confined to the roots, within the limits, its ``mode``
+        fit for what is at the output, checked against its catalogue; or SpecError."""
+        from .modes import check_mode
+
         if not isinstance(data, dict):
             raise SpecError([("<body>", "a job spec is a JSON object")])
         spec = JobSpec.parse(data)
+        spec = self.roots.confine_spec(spec)  # before anything opens a path
+        spec.check_limits(self.limits)
+        check_mode(spec)
         self.checker(spec)
         return spec
+
+    def prepare_confined(self, spec: JobSpec):
+        """:func:`service.job.prepare_job` under the service's roots and limits: the paths are
+        checked again (a symlink may have changed since the submission), and so is every file
+        of the plan, before anything is written."""
+        from .job import prepare_job
+
+        spec = self.roots.confine_spec(spec)
+        return prepare_job(spec, limits=self.limits,
+                           check_files=lambda paths: self.roots.check_files(paths, "catalog"))
 
     def submit(self, data: dict, *, owner: str | None = None, schedule: str | None = None) -> JobRecord:
         spec = self.validate(data)
@@ -123,7 +189,15 @@ class Service:
             res = scan(cat, paths, assume_crs=assume_crs)
         log.info("rescanned %s into %s: %s", paths, catalog_path, res)
 
-    def cancel(self, job_id: str) -> JobRecord:
+    def cancel(self, job_id: str, by=None) -> JobRecord:
+        """Cancel a job; ``by`` (a :class:`~service.auth.Principal`) must own it or hold ``admin``."""
+        if by is not None and "admin" not in by.scopes:
+            owner = self.store.get_job(job_id).owner
+            if owner != by.name:
+                from .errors import ScopeError
+
+                raise ScopeError(f"job {job_id} belongs to {owner or 'nobody'!r}; only its owner or a token "
+                                 f"with the 'admin' scope can cancel it")
         job = self.store.request_cancel(job_id)
         with self._lock:
             ev = self._cancel.get(job_id)
@@ -142,10 +216,21 @@ class Service:
                 if self.settings.scheduler:
                     self._client = Client(self.settings.scheduler, timeout="30s")
                 else:
-                    self._own_cluster = make_local_cluster(self.settings.n_workers)
+                    self._own_cluster = make_local_cluster(self.settings.n_workers, **self.cluster_options())
                     self._client = Client(self._own_cluster)
                     log.info("LocalCluster at %s", self._own_cluster.scheduler_address)
             return self._client
+
+    def cluster_options(self) -> dict:
+        """LocalCluster options: the scheduler and workers on the loopback; the dashboard (only with
+        ``dashboard = true``) on the service's own address, else no HTTP server beyond the loopback."""
+        s = self.settings
+        host = s.host or "127.0.0.1"
+        if s.dashboard:
+            addr = f"[{host}]:{s.dashboard_port}" if ":" in host else f"{host}:{s.dashboard_port}"
+            return {"host": "127.0.0.1", "dashboard_address": addr, "scheduler_kwargs": {"dashboard": True}}
+        return {"host": "127.0.0.1", "dashboard_address": None,
+                "scheduler_kwargs": {"dashboard": False, "dashboard_address": "127.0.0.1:0"}}
 
     # -- running ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -192,12 +277,16 @@ class Service:
 
     def _next_job(self) -> JobRecord | None:
         with self._lock:
-            while self._resume:
-                jid = self._resume.pop(0)
-                job = self.store.claim(jid)
-                if job is not None:
-                    return job
-            return self.store.claim()
+            job = None
+            while self._resume and job is None:
+                job = self.store.claim(self._resume.pop(0))
+            if job is None:
+                job = self.store.claim()
+        if job is not None and job.runs > 1 and (job.spec or {}).get("mode") in ("full", "replace"):
+            # a job picked up again after a crash or a halt finishes the mosaic it started: its
+            # tiles already done are kept (a 'replace' must not delete its own work)
+            job.spec = {**job.spec, "mode": "resume"}
+        return job
 
     def _runner_loop(self) -> None:
         while not self._stop.is_set():
@@ -241,7 +330,10 @@ class Service:
                 return JobState.FAILED
             log.info("job %s: %d chunks (run %d)", job.id, prepared.total, job.runs)
             s = self.settings
-            report = run_job(spec, prepared=prepared, client=self.dask_client(), ledger=self.store.ledger(job.id),
+            from .modes import with_mosaic_record
+
+            report = run_job(spec, prepared=prepared, client=self.dask_client(),
+                             ledger=with_mosaic_record(prepared, self.store.ledger(job.id)),
                              progress=self._progress_writer(job.id, cancel), cancel=cancel, stop=self._stop,
                              max_in_flight=s.max_in_flight,
                              policy=RetryPolicy(max_attempts=s.max_attempts, base_delay=s.retry_delay),

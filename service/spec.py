@@ -29,7 +29,7 @@ class SpecError(PointmillError, ValueError):
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
 
 class GroundSpec(BaseModel):
@@ -110,6 +110,87 @@ class HelmertSpec(_Strict):
         return self.model_dump(exclude={"source"})
 
 
+MAX_DEPTH = 32  # nesting of a job spec (tables, lists); a real one is 4 deep
+
+
+def bad_values(data, max_depth: int = MAX_DEPTH) -> list[tuple[str, str]]:
+    """Non-finite numbers (NaN, ±Infinity) anywhere in ``data``, and nesting deeper than ``max_depth``.
+
+    Iterative, so that a hostile document cannot exhaust the stack; each is (field, message).
+    """
+    out: list[tuple[str, str]] = []
+    stack = [("", data, 0)]
+    while stack and len(out) < 20:
+        path, v, depth = stack.pop()
+        if isinstance(v, float) and not math.isfinite(v):
+            out.append((path or "<spec>", f"{v} is not a finite number"))
+        elif isinstance(v, (dict, list, tuple)):
+            if depth >= max_depth:
+                out.append((path or "<spec>", f"nested more than {max_depth} levels deep"))
+                continue
+            items = v.items() if isinstance(v, dict) else enumerate(v)
+            for k, x in items:
+                stack.append((f"{path}.{k}" if path else str(k), x, depth + 1))
+    return out
+
+
+class Limits(BaseModel):
+    """The largest job accepted, checked before any work starts; each refusal names its field.
+
+    The library's defaults (:data:`LIBRARY_LIMITS`) are generous: they only stop jobs that
+    cannot run at all. The service has its own, tighter, in its config (``[limits]``).
+    """
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+    max_area: float = Field(1e13, gt=0, description="largest area (m², of the job's bounding box)")
+    max_cells: float = Field(1e14, gt=0, description="most raster cells per job (the mosaic's shape)")
+    max_tile: float = Field(100_000.0, gt=0, description="largest tile (m)")
+    min_cell: float = Field(0.01, gt=0, description="smallest cell (m)")
+    max_cell: float = Field(10_000.0, gt=0, description="largest cell (m)")
+    max_tile_cells: int = Field(32_768, ge=1, description="most cells along a tile's side (tile / cell)")
+    max_points_per_chunk: float = Field(2e9, gt=0, description=(
+        "most points one chunk (tile + buffer) may read, estimated from the catalogue's point densities"))
+
+    def check_grid(self, tile: float, cell: float) -> list[tuple[str, str]]:
+        errors = []
+        if tile > self.max_tile:
+            errors.append(("tile", f"tile {tile:g} m is over the limit of {self.max_tile:g} m"))
+        if cell < self.min_cell:
+            errors.append(("cell", f"cell {cell:g} m is under the limit of {self.min_cell:g} m"))
+        if cell > self.max_cell:
+            errors.append(("cell", f"cell {cell:g} m is over the limit of {self.max_cell:g} m"))
+        if tile / cell > self.max_tile_cells:
+            errors.append(("tile", f"a tile of {tile:g} m holds {tile / cell:,.0f} cells of {cell:g} m along its side; "
+                                   f"the limit is {self.max_tile_cells:,} (use smaller tiles)"))
+        return errors
+
+    def check_extent(self, bounds, tile: float, cell: float, field: str = "area") -> list[tuple[str, str]]:
+        """The job's bounding box ``bounds`` (mosaic CRS) against ``max_area`` and ``max_cells``
+        (cells counted over the whole tiles the mosaic will hold)."""
+        x0, y0, x1, y1 = (float(v) for v in bounds)
+        errors = []
+        area = (x1 - x0) * (y1 - y0)
+        if area > self.max_area:
+            errors.append((field, f"the area covers {area / 1e6:,.0f} km², over the limit of "
+                                  f"{self.max_area / 1e6:,.0f} km²"))
+        nx = (math.ceil(x1 / tile) - math.floor(x0 / tile)) * tile / cell
+        ny = (math.ceil(y1 / tile) - math.floor(y0 / tile)) * tile / cell
+        if nx * ny > self.max_cells:
+            errors.append((field if area > self.max_area or field != "area" else "cell",
+                           f"the mosaic would hold {nx * ny:.3g} cells of {cell:g} m, over the limit of "
+                           f"{self.max_cells:.3g}"))
+        return errors
+
+    def check_points(self, points: float, where: str) -> list[tuple[str, str]]:
+        if points > self.max_points_per_chunk:
+            return [("tile", f"about {points:,.0f} points fall in one chunk ({where}), over the limit of "
+                             f"{self.max_points_per_chunk:,.0f} per chunk; use smaller tiles")]
+        return []
+
+
+LIBRARY_LIMITS = Limits()
+
+
 class JobSpec(_Strict):
     """One processing job: catalogue + area + grid + products + stage options → Zarr mosaic."""
 
@@ -123,7 +204,10 @@ class JobSpec(_Strict):
     cell: float = Field(1.0, gt=0, description="raster cell size in metres")
     buffer: float | None = Field(None, ge=0, description="chunk buffer in metres; default derived from the stages")
     products: list[str] = Field(default_factory=lambda: list(BASE_PRODUCTS))
-    mode: Literal["full", "incremental"] = "full"
+    mode: Literal["full", "resume", "incremental", "replace"] = Field("full", description=(
+        "full: write a new mosaic (refused when the output exists); resume: finish the mosaic, skipping tiles it "
+        "holds as done from the same inputs and options; incremental: recompute the tiles changed since a scan; "
+        "replace: delete the existing mosaic and write it anew"))
     changed_since: int | None = Field(None, description="scan id for mode = incremental")
     ground: GroundSpec = Field(default_factory=GroundSpec)
     noise: dict[str, Any] = Field(default_factory=dict)
@@ -145,6 +229,32 @@ class JobSpec(_Strict):
             if CRS.from_user_input(h.source) == src:
                 return h.params()
         return None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _finite(cls, data):
+        # NaN and Infinity are valid TOML (and Python's JSON); no job option means them
+        bad = bad_values(data)
+        if bad:
+            raise ValueError("; ".join(f"{f}: {m}" for f, m in bad))
+        return data
+
+    def check_limits(self, limits: Limits | None = None) -> None:
+        """Refuse (SpecError naming the fields) a job over ``limits`` (default :data:`LIBRARY_LIMITS`)
+        as far as the spec alone tells; the catalogue's extent and densities are checked at planning."""
+        limits = limits or LIBRARY_LIMITS
+        errors = limits.check_grid(self.tile, self.cell)
+        if isinstance(self.area, list):
+            errors += limits.check_extent(self.area, self.tile, self.cell)
+        elif isinstance(self.area, dict) and not isinstance(self.area.get("crs"), str):
+            from shapely.geometry import shape
+
+            try:
+                errors += limits.check_extent(shape(self.area).bounds, self.tile, self.cell)
+            except Exception as exc:  # noqa: BLE001 - shapely's errors for a malformed polygon
+                errors.append(("area", f"not a valid GeoJSON geometry: {exc}"))
+        if errors:
+            raise SpecError(errors)
 
     @field_validator("crs")
     @classmethod
@@ -177,6 +287,16 @@ class JobSpec(_Strict):
             return [float(a) for a in v]
         if v.get("type") not in ("Polygon", "MultiPolygon"):
             raise ValueError("area must be a bounding box or a GeoJSON Polygon/MultiPolygon")
+        from shapely.geometry import shape
+
+        try:
+            geom = shape(v)
+        except Exception as exc:  # noqa: BLE001 - shapely says what is wrong with the coordinates
+            raise ValueError(f"not a valid GeoJSON {v.get('type')}: {exc}") from None
+        if geom.is_empty or not geom.area > 0:
+            raise ValueError(f"the {v.get('type')} encloses no area")
+        if "crs" in v and not isinstance(v["crs"], str):
+            raise ValueError("area.crs names a CRS, e.g. 'EPSG:4326'")
         return v
 
     @field_validator("products")
@@ -268,10 +388,18 @@ class JobSpec(_Strict):
 
     @classmethod
     def parse(cls, data: dict, source: str | None = None) -> "JobSpec":
+        if not isinstance(data, dict):
+            raise SpecError([("<spec>", f"a job spec is a table of options (an object), not {type(data).__name__}")],
+                            source)
+        bad = bad_values(data)
+        if bad:
+            raise SpecError(bad, source)
         try:
             return cls.model_validate(data)
         except ValidationError as exc:
             raise SpecError(errors_of(exc), source) from None
+        except RecursionError:
+            raise SpecError([("<spec>", "nested too deep")], source) from None
 
 
 def errors_of(exc: ValidationError) -> list[tuple[str, str]]:

@@ -3,6 +3,7 @@ size limits, the error table, and the routes over a store (no job runner, no clu
 from __future__ import annotations
 
 import json
+import tempfile
 
 import pytest
 from fastapi.testclient import TestClient
@@ -40,6 +41,8 @@ def settings(**kw):
               {"name": "submitter", "hash": hash_token(SUBMIT), "scopes": ["submit"]},
               {"name": "ops", "hash": hash_token(BOTH, method="pbkdf2_sha256", iterations=1000),
                "scopes": ["read", "submit"]}]
+    kw.setdefault("input_roots", [tempfile.gettempdir()])  # pytest's tmp_path folders
+    kw.setdefault("output_roots", [tempfile.gettempdir()])
     return load_settings(None, store=":memory:", tokens=tokens, **kw)
 
 

@@ -44,6 +44,8 @@ def fake_prepare(spec):
     n, _, sleep = (spec.name or "4").partition(":")
     out = Path(spec.output)
     out.mkdir(parents=True, exist_ok=True)
+    # looks like a mosaic to the mode checks: writing into it again needs mode = resume or replace
+    (out / "zarr.json").write_text('{"zarr_format": 3, "node_type": "group", "attributes": {"pointmill:layout": {}}}')
     if spec.name == "broken":
         raise RuntimeError("catalogue is corrupt")
     return FakePrepared(tasks_for(int(n), sleep=float(sleep or 0)), out)
@@ -52,12 +54,14 @@ def fake_prepare(spec):
 def make_service(tmp_path, dask_client, **kw):
     s = load_settings(None, store=str(tmp_path / "svc.sqlite"), poll_interval=0.05, retry_delay=0.05,
                       tokens=[{"name": "alice", "hash": hash_token(TOKEN), "scopes": ["read", "submit"]},
-                              {"name": "bob", "hash": hash_token(READER), "scopes": ["read"]}], **kw)
+                              {"name": "bob", "hash": hash_token(READER), "scopes": ["read"]}],
+                      input_roots=[str(tmp_path)], output_roots=[str(tmp_path)], **kw)
     return Service(s, client=dask_client, checker=lambda spec: None, prepare=fake_prepare, chunk_fn=fake_chunk)
 
 
-def spec(tmp_path, name="4", out="out.zarr"):
-    return {"catalog": "/unused.sqlite", "output": str(tmp_path / out), "crs": "EPSG:25832", "name": name}
+def spec(tmp_path, name="4", out="out.zarr", **kw):
+    return {"catalog": str(tmp_path / "unused.sqlite"), "output": str(tmp_path / out), "crs": "EPSG:25832",
+            "name": name, **kw}
 
 
 @pytest.fixture
@@ -131,8 +135,10 @@ def test_cancel_a_running_job(running, tmp_path):
     assert 1 <= len(done) < 40
     for ch in done:  # the chunks written before the cancel are intact
         assert np.all(np.load(tmp_path / "out.zarr" / f"{ch['key']}.npy") == float(ch["fingerprint"][2:]))
-    # the output is free again
-    assert c.submit(spec(tmp_path, "1")).wait(poll=0.05, timeout=30).state == "succeeded"
+    # the output is free again (and, now that it exists, writing into it takes an explicit mode)
+    with pytest.raises(SpecRejected, match="mode = 'full' writes a new one only"):
+        c.submit(spec(tmp_path, "1"))
+    assert c.submit(spec(tmp_path, "1", mode="resume")).wait(poll=0.05, timeout=30).state == "succeeded"
 
 
 def test_a_job_that_cannot_be_prepared_fails_with_its_error(running, tmp_path):

@@ -67,7 +67,8 @@ def tile_of(layout_tiles, key, arr):
 class Server:
     """``pointmill serve`` in its own session; joins ``scheduler``, or starts its own LocalCluster."""
 
-    def __init__(self, root: Path, store: Path, *, scheduler: str | None = None, schedules: str = ""):
+    def __init__(self, root: Path, store: Path, *, scheduler: str | None = None, schedules: str = "",
+                 roots: Path | None = None):
         self.port = free_port()
         self.root = root
         cfg = root / f"service-{self.port}.toml"
@@ -75,6 +76,8 @@ class Server:
 store = "{store}"
 host = "127.0.0.1"
 port = {self.port}
+input_roots = ["{roots or root}"]
+output_roots = ["{roots or root}"]
 n_workers = 2
 {f'scheduler = "{scheduler}"' if scheduler else ""}
 max_in_flight = 2
@@ -312,7 +315,7 @@ def test_sigkill_halfway_then_resume(scene, cluster):
     work = root / "crash"
     work.mkdir()
     store = work / "service.sqlite"
-    a = Server(work, store)
+    a = Server(work, store, roots=root)
     try:
         job = a.client.submit(job_spec(root / "cat.sqlite", work / "crash.zarr"))
         wait_until(lambda: job.status().chunks.get("done", 0) >= 12, timeout=180, poll=0.02)
@@ -325,7 +328,7 @@ def test_sigkill_halfway_then_resume(scene, cluster):
     assert con.execute("SELECT state FROM jobs WHERE id = ?", (job.id,)).fetchone()[0] == "running"
     con.close()
 
-    b = Server(work, store, scheduler=cluster[0])
+    b = Server(work, store, scheduler=cluster[0], roots=root)
     try:
         st = b.client.job(job.id).wait(poll=0.2, timeout=240)
         assert st.state == "succeeded", st.data
@@ -361,7 +364,8 @@ def test_scheduled_rescan_then_incremental_job(scene, cluster):
     out = work / "nightly.zarr"
     shutil.copytree(root / "reference.zarr", out)  # last night's mosaic
     t = {"now": 1_700_000_000.0}  # 2023-11-14 22:13:20 UTC
-    settings = load_settings(None, store=str(work / "svc.sqlite"), poll_interval=0.1, schedules=[{
+    settings = load_settings(None, store=str(work / "svc.sqlite"), poll_interval=0.1, input_roots=[str(work)],
+                             output_roots=[str(work)], schedules=[{
         "name": "nightly", "cron": "0 2 * * *", "rescan": [str(work / "laz")], "incremental": True,
         "spec": job_spec(work / "cat.sqlite", out)}])
     svc = Service(settings, client=cluster[1], clock=lambda: t["now"])

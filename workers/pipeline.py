@@ -159,7 +159,7 @@ def crop_tile(ctx: JobContext, layers: dict[str, np.ndarray]) -> dict[str, np.nd
     return out
 
 
-_writers: dict[str, MosaicWriter] = {}
+_writers: dict[tuple, MosaicWriter] = {}  # by (output, layout): a replaced mosaic may have another grid
 
 
 def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
@@ -176,9 +176,9 @@ def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
         layers, timings = _empty_layers(ctx), {}
     tic = time.perf_counter()
     tiles = crop_tile(ctx, layers)
-    writer = _writers.get(ctx.output)
+    writer = _writers.get((ctx.output, ctx.layout))
     if writer is None:
-        writer = _writers[ctx.output] = MosaicWriter(ctx.output, ctx.layout)
+        writer = _writers[(ctx.output, ctx.layout)] = MosaicWriter(ctx.output, ctx.layout)
     writer.write_tile(task.ti, task.tj, tiles)
     timings["write"] = time.perf_counter() - tic
     timings["read"] = t_read
