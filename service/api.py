@@ -115,7 +115,7 @@ class BodyLimit:
         await send({"type": "http.response.body", "body": body})
 
 
-_bearer = HTTPBearer(auto_error=False, description="a pointmill token (scopes: read, submit)")
+_bearer = HTTPBearer(auto_error=False, description="a pointmill token (scopes: read, submit, admin)")
 
 
 def scope_dependency(service, scope: str):
@@ -204,9 +204,10 @@ def jobs_router(service) -> APIRouter:
     def get_job(job_id: str, who: Principal = Depends(read)):
         return job_view(service, service.store.get_job(job_id))
 
-    @r.post("/jobs/{job_id}/cancel", summary="Cancel a job (queued: at once; running: within seconds)")
+    @r.post("/jobs/{job_id}/cancel", summary="Cancel a job (queued: at once; running: within seconds)",
+            description="Only the job's owner (the token's name), or a token with the 'admin' scope.")
     def cancel_job(job_id: str, who: Principal = Depends(submit)):
-        return job_view(service, service.cancel(job_id))
+        return job_view(service, service.cancel(job_id, by=who))
 
     @r.get("/jobs/{job_id}/report", summary="The report of a finished job")
     def get_report(job_id: str, who: Principal = Depends(read)):
@@ -271,7 +272,7 @@ def create_app(service, *, manage: bool = True) -> FastAPI:
 
     app = FastAPI(title="pointmill", version=API_VERSION, lifespan=lifespan,
                   description="Seam-free DSM, DTM, CHM and urban morphology mosaics from airborne LiDAR, on Dask. "
-                              "Send 'Authorization: Bearer <token>'; scopes: read, submit.")
+                              "Send 'Authorization: Bearer <token>'; scopes: read, submit, admin.")
     app.add_exception_handler(PointmillError, _pointmill_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
     app.include_router(health_router(service))

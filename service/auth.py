@@ -7,8 +7,10 @@ per request; ``pbkdf2_sha256`` hashes are accepted too. Every stored hash is com
 :func:`hmac.compare_digest`, and every entry is examined, so the time taken does not tell
 which token nearly matched.
 
-Scopes: ``read`` (list and inspect jobs, products) and ``submit`` (submit and cancel
-jobs). A token holds the scopes listed for it; ``submit`` does not imply ``read``.
+Scopes: ``read`` (list and inspect jobs, products), ``submit`` (submit jobs, and cancel
+one's own) and ``admin`` (cancel anyone's job, scheduled ones included). A token holds the
+scopes listed for it; none implies another (``admin`` alone cannot cancel: that takes
+``submit`` too).
 """
 from __future__ import annotations
 
@@ -24,8 +26,8 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .errors import AuthError, ScopeError
 
-Scope = Literal["read", "submit"]
-SCOPES: tuple[str, ...] = ("read", "submit")
+Scope = Literal["read", "submit", "admin"]
+SCOPES: tuple[str, ...] = ("read", "submit", "admin")
 PBKDF2_ITERATIONS = 200_000
 
 
@@ -35,7 +37,7 @@ class TokenEntry(BaseModel):
     model_config = ConfigDict(extra="forbid")
     name: str = Field(..., description="who holds the token (shown in job records as the owner)")
     hash: str = Field(..., description="'sha256$SALT$HEX' or 'pbkdf2_sha256$ITER$SALT$HEX'; never the token")
-    scopes: list[Scope] = Field(default_factory=lambda: ["read"], description="read and/or submit")
+    scopes: list[Scope] = Field(default_factory=lambda: ["read"], description="read, submit, admin")
 
     @field_validator("hash")
     @classmethod

@@ -55,7 +55,8 @@ def register(sub):
 
     t = sub.add_parser("token", help="create an API token (its hash goes into the tokens file)")
     t.add_argument("name", help="who the token is for")
-    t.add_argument("--scopes", default="read,submit", help="comma-separated: read, submit (default both)")
+    t.add_argument("--scopes", default="read,submit",
+                   help="comma-separated: read, submit, admin (default read,submit; admin: cancel anyone's jobs)")
     t.add_argument("--tokens-file", help="tokens file (default: the config's tokens_file)")
     t.add_argument("--config", help="service config file")
     t.set_defaults(func=cmd_token)
@@ -162,7 +163,11 @@ def cmd_token(args) -> int:
     if path is None:
         print("pointmill: error: give --tokens-file or set tokens_file in the service config", file=sys.stderr)
         return 2
-    token = add_token(path, args.name, [s.strip() for s in args.scopes.split(",") if s.strip()])
+    try:
+        token = add_token(path, args.name, [s.strip() for s in args.scopes.split(",") if s.strip()])
+    except ValueError as exc:  # unknown scope, name taken
+        print(f"pointmill: error: {exc}", file=sys.stderr)
+        return 2
     print(token)
     print(f"(stored hashed in {path}; this is the only time the token is shown)", file=sys.stderr)
     return 0

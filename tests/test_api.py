@@ -113,7 +113,7 @@ def test_tokens_are_not_stored_in_clear(tmp_path):
     with pytest.raises(ValueError, match="exists already"):
         add_token(f, "ci", ["read"])
     with pytest.raises(ValueError, match="unknown scope"):
-        add_token(f, "x", ["admin"])
+        add_token(f, "x", ["root"])
 
 
 def test_auth_off_on_trusted_loopback(catalog, tmp_path):
@@ -245,3 +245,49 @@ def test_error_table():
     assert status_for(PayloadTooLargeError("x")) == 413
     assert status_for(RuntimeError("x")) == 500
     assert len({t for t, _ in ERROR_STATUS}) == len(ERROR_STATUS)
+
+
+# -- jobs belong to their owner ------------------------------------------------------------------------
+OTHER = "pm_other_submitter_token_0123456789abcdefgh"
+ADMIN = "pm_admin_token_for_tests_0123456789abcdefghi"
+
+
+@pytest.fixture
+def owners():
+    tokens = [{"name": "alice", "hash": hash_token(SUBMIT), "scopes": ["read", "submit"]},
+              {"name": "bob", "hash": hash_token(OTHER), "scopes": ["read", "submit"]},
+              {"name": "root", "hash": hash_token(ADMIN), "scopes": ["submit", "admin"]}]
+    svc = Service(load_settings(None, store=":memory:", tokens=tokens, input_roots=[tempfile.gettempdir()],
+                                output_roots=[tempfile.gettempdir()]), store=MemoryStore())
+    with TestClient(create_app(svc, manage=False)) as c:
+        yield svc, c
+
+
+def test_only_the_owner_or_an_admin_cancels(owners, catalog, tmp_path):
+    svc, c = owners
+    a = c.post("/jobs", json=spec_for(catalog, tmp_path / "a"), headers=H(SUBMIT)).json()
+    assert a["owner"] == "alice"
+    r = c.post(f"/jobs/{a['id']}/cancel", headers=H(OTHER))
+    assert r.status_code == 403 and "belongs to 'alice'" in r.json()["message"] and "'admin'" in r.json()["message"]
+    assert svc.store.get_job(a["id"]).state.value == "queued" and not svc.store.get_job(a["id"]).cancel_requested
+    assert c.post(f"/jobs/{a['id']}/cancel", headers=H(SUBMIT)).json()["state"] == "cancelled"  # the owner
+    b = c.post("/jobs", json=spec_for(catalog, tmp_path / "b"), headers=H(OTHER)).json()
+    r = c.post(f"/jobs/{b['id']}/cancel", headers=H(ADMIN))  # an admin cancels anyone's
+    assert r.status_code == 200 and r.json()["state"] == "cancelled"
+    # scheduled jobs belong to no token: only an admin cancels them
+    job = svc.submit(spec_for(catalog, tmp_path / "c"), owner="schedule:nightly", schedule="nightly")
+    assert c.post(f"/jobs/{job.id}/cancel", headers=H(SUBMIT)).status_code == 403
+    assert c.post(f"/jobs/{job.id}/cancel", headers=H(ADMIN)).status_code == 200
+    assert c.post("/jobs/nope/cancel", headers=H(OTHER)).status_code == 404
+
+
+def test_token_command_accepts_the_admin_scope(tmp_path, capsys):
+    from pointmill.service.auth import load_tokens_file
+    from pointmill.service.cli import main
+
+    f = tmp_path / "tokens.json"
+    assert main(["token", "ops", "--scopes", "read,submit,admin", "--tokens-file", str(f)]) == 0
+    tok = capsys.readouterr().out.strip()
+    (e,) = load_tokens_file(f)
+    assert e.scopes == ["read", "submit", "admin"] and tok.startswith("pm_")
+    assert main(["token", "x", "--scopes", "root", "--tokens-file", str(f)]) != 0
