@@ -26,6 +26,8 @@ def register(sub):
     s.add_argument("--scheduler", help="Dask scheduler to join (default: a LocalCluster)")
     s.add_argument("--workers", type=int, dest="n_workers", help="LocalCluster worker processes")
     s.add_argument("--no-auth", action="store_true", help="accept requests without a token (trusted loopback only)")
+    s.add_argument("--dashboard", action="store_true",
+                   help="serve the Dask dashboard of the service's own LocalCluster, on --host (port: dashboard_port)")
     s.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("submit", help="submit a job file to the service")
@@ -78,6 +80,8 @@ def cmd_serve(args) -> int:
                  "n_workers": args.n_workers}
     if args.no_auth:
         overrides["auth"] = False
+    if args.dashboard:
+        overrides["dashboard"] = True
     settings = load_settings(args.config, **overrides)
     if settings.auth and not settings.all_tokens():
         print("pointmill: warning: no token is configured; every request will be refused "
