@@ -12,10 +12,12 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import APIRouter, Depends, FastAPI, Query, Request
+from pydantic import BaseModel
 from fastapi.concurrency import run_in_threadpool
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
+from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from pointmill.catalog.errors import OptionError, PointmillError
 
@@ -59,15 +61,86 @@ def error_body(exc: BaseException) -> dict:
     return body
 
 
+class ErrorItem(BaseModel):
+    field: str
+    message: str
+
+
+class ErrorBody(BaseModel):
+    """Every error the API answers: its type, a message, and for 422 every bad field."""
+
+    error: str
+    message: str
+    errors: list[ErrorItem] | None = None
+
+
+_DESCRIPTIONS = {
+    400: "a request pointmill cannot carry out",
+    401: "missing or invalid bearer token",
+    403: "the token lacks the scope (or, to cancel, is neither the job's owner nor 'admin')",
+    404: "no such job",
+    409: "the job's state does not allow it, or another active job writes the same output",
+    413: "request body over max_request_bytes",
+    422: "invalid request: every bad field is named in 'errors'",
+    503: "the service is not healthy, or the Dask cluster cannot be reached",
+}
+
+
+def error_responses(*codes: int) -> dict:
+    """OpenAPI ``responses=`` for these error codes, all answered as :class:`ErrorBody`; 401 and
+    413 are added to every route (auth and the body limit apply to all)."""
+    return {c: {"model": ErrorBody, "description": _DESCRIPTIONS[c]} for c in sorted({*codes, 413})}
+
+
 def _pointmill_error(request: Request, exc: PointmillError):
     code = status_for(exc)
     headers = {"WWW-Authenticate": "Bearer"} if code == 401 else None
     return JSONResponse(error_body(exc), status_code=code, headers=headers)
 
 
+def _http_error(request: Request, exc: StarletteHTTPException):
+    """Starlette's own errors (unknown path, method not allowed) in the API's error shape. A 405
+    lists every method of the path in ``Allow`` (Starlette names only the first route's)."""
+    headers = dict(exc.headers or {})
+    if exc.status_code == 405:
+        import re
+
+        methods = set()
+        for template, ops in request.app.openapi().get("paths", {}).items():
+            pattern = "^" + re.sub(r"\\\{[^/]+?\\\}", "[^/]+", re.escape(template)) + "$"
+            if re.match(pattern, request.url.path):
+                methods |= {m.upper() for m in ops}
+        if methods:
+            headers = {k: v for k, v in headers.items() if k.lower() != "allow"}
+            headers["Allow"] = ", ".join(sorted(methods))
+    name = {404: "NotFound", 405: "MethodNotAllowed"}.get(exc.status_code, "HTTPError")
+    return JSONResponse({"error": name, "message": str(exc.detail)}, status_code=exc.status_code,
+                        headers=headers or None)
+
+
 def _validation_error(request: Request, exc: RequestValidationError):
     errors = [(".".join(str(p) for p in e["loc"]), e["msg"]) for e in exc.errors()]
     return _pointmill_error(request, SpecError(errors, "request"))
+
+
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not valid JSON (numbers must be finite)")
+
+
+def parse_json_body(raw: bytes):
+    """A request body as JSON, or :class:`SpecError` naming ``<body>``: not UTF-8, not JSON, NaN or
+    Infinity, or nested past the parser's recursion limit (the job spec then refuses anything
+    nested more than :data:`service.spec.MAX_DEPTH` levels, without recursing)."""
+    try:
+        text = raw.decode("utf-8") if raw else "null"
+    except UnicodeDecodeError as exc:
+        raise SpecError([("<body>", f"not UTF-8 text: {exc.reason} at byte {exc.start}")], "request") from None
+    try:
+        return json.loads(text, parse_constant=_no_constant)
+    except RecursionError:
+        raise SpecError([("<body>", "JSON nested too deep")], "request") from None
+    except ValueError as exc:  # JSONDecodeError is one
+        raise SpecError([("<body>", f"not valid JSON: {exc}")], "request") from None
 
 
 PRODUCTS = {
@@ -179,44 +252,42 @@ def jobs_router(service) -> APIRouter:
     @r.post("/jobs", status_code=201, summary="Submit a job",
             openapi_extra={"requestBody": {"required": True,
                                            "content": {"application/json": {"schema": body_schema}}}},
-            responses={422: {"description": "invalid spec; every bad field is named"},
-                       409: {"description": "another active job writes the same output"}})
+            responses=error_responses(401, 403, 409, 422))
     async def submit_job(request: Request, who: Principal = Depends(submit)):
-        raw = b""
+        raw = bytearray()
         async for chunk in request.stream():
             raw += chunk
             if len(raw) > limit:
                 raise PayloadTooLargeError(f"request body over {limit} bytes")
-        try:
-            data = json.loads(raw or b"null")
-        except json.JSONDecodeError as exc:
-            raise SpecError([("<body>", f"not valid JSON: {exc}")], "request") from None
+        data = parse_json_body(bytes(raw))
         job = await run_in_threadpool(service.submit, data, owner=who.name)
         return job_view(service, job)
 
-    @r.get("/jobs", summary="List jobs, newest first")
+    @r.get("/jobs", summary="List jobs, newest first", responses=error_responses(401, 403, 422))
     def list_jobs(state: list[JobState] | None = Query(None), limit: int = Query(100, ge=1, le=10_000),
                   who: Principal = Depends(read)):
         jobs = service.store.list_jobs(state, limit=limit)
         return {"jobs": [job_view(service, j, detail=False) for j in jobs]}
 
-    @r.get("/jobs/{job_id}", summary="A job: state, progress, chunks by state, points/s, time left, errors")
+    @r.get("/jobs/{job_id}", summary="A job: state, progress, chunks by state, points/s, time left, errors",
+           responses=error_responses(401, 403, 404))
     def get_job(job_id: str, who: Principal = Depends(read)):
         return job_view(service, service.store.get_job(job_id))
 
     @r.post("/jobs/{job_id}/cancel", summary="Cancel a job (queued: at once; running: within seconds)",
-            description="Only the job's owner (the token's name), or a token with the 'admin' scope.")
+            description="Only the job's owner (the token's name), or a token with the 'admin' scope.",
+            responses=error_responses(401, 403, 404, 409))
     def cancel_job(job_id: str, who: Principal = Depends(submit)):
         return job_view(service, service.cancel(job_id, by=who))
 
-    @r.get("/jobs/{job_id}/report", summary="The report of a finished job")
+    @r.get("/jobs/{job_id}/report", summary="The report of a finished job", responses=error_responses(401, 403, 404, 409))
     def get_report(job_id: str, who: Principal = Depends(read)):
         job = service.store.get_job(job_id)
         if job.report is None:
             raise JobStateError(f"job {job_id} is {job.state.value}; its report is written when it ends")
         return job.report
 
-    @r.get("/jobs/{job_id}/chunks", summary="The job's chunk ledger")
+    @r.get("/jobs/{job_id}/chunks", summary="The job's chunk ledger", responses=error_responses(401, 403, 404, 422))
     def get_chunks(job_id: str, state: ChunkState | None = None, limit: int = Query(1000, ge=1, le=1_000_000),
                    who: Principal = Depends(read)):
         service.store.get_job(job_id)
@@ -229,7 +300,8 @@ def products_router(service) -> APIRouter:
     r = APIRouter(tags=["products"])
     read = scope_dependency(service, "read")
 
-    @r.get("/products", summary="Products pointmill makes, and the mosaics this service has written")
+    @r.get("/products", summary="Products pointmill makes, and the mosaics this service has written",
+           responses=error_responses(401, 403))
     def products(who: Principal = Depends(read)):
         mosaics = []
         for j in service.store.list_jobs([JobState.SUCCEEDED, JobState.PARTIAL], limit=1000):
@@ -240,7 +312,7 @@ def products_router(service) -> APIRouter:
         return {"products": [{"name": k, "description": PRODUCTS.get(k, "")} for k in KNOWN_PRODUCTS],
                 "mosaics": mosaics}
 
-    @r.get("/schedules", summary="Configured schedules, their last and next runs")
+    @r.get("/schedules", summary="Configured schedules, their last and next runs", responses=error_responses(401, 403))
     def schedules(who: Principal = Depends(read)):
         return {"schedules": service.scheduler.status()}
 
@@ -275,6 +347,7 @@ def create_app(service, *, manage: bool = True) -> FastAPI:
                               "Send 'Authorization: Bearer <token>'; scopes: read, submit, admin.")
     app.add_exception_handler(PointmillError, _pointmill_error)
     app.add_exception_handler(RequestValidationError, _validation_error)
+    app.add_exception_handler(StarletteHTTPException, _http_error)
     app.include_router(health_router(service))
     app.include_router(jobs_router(service))
     app.include_router(products_router(service))

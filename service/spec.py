@@ -111,6 +111,7 @@ class HelmertSpec(_Strict):
 
 
 MAX_DEPTH = 32  # nesting of a job spec (tables, lists); a real one is 4 deep
+MAX_MAGNITUDE = 1e15  # no option or coordinate means a larger number (metres, counts, degrees)
 
 
 def bad_values(data, max_depth: int = MAX_DEPTH) -> list[tuple[str, str]]:
@@ -124,6 +125,10 @@ def bad_values(data, max_depth: int = MAX_DEPTH) -> list[tuple[str, str]]:
         path, v, depth = stack.pop()
         if isinstance(v, float) and not math.isfinite(v):
             out.append((path or "<spec>", f"{v} is not a finite number"))
+        elif isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) > MAX_MAGNITUDE:
+            shown = (f"{v:.6g}" if isinstance(v, float) else str(v) if abs(v) < 10**24
+                     else f"an integer of about {int(v.bit_length() * 0.30103)} digits")
+            out.append((path or "<spec>", f"{shown} is out of range (|x| ≤ {MAX_MAGNITUDE:g})"))
         elif isinstance(v, (dict, list, tuple)):
             if depth >= max_depth:
                 out.append((path or "<spec>", f"nested more than {max_depth} levels deep"))
@@ -336,7 +341,7 @@ class JobSpec(_Strict):
     @model_validator(mode="after")
     def _grid(self):
         n = self.tile / self.cell
-        if abs(n - round(n)) > 1e-9 * max(1.0, n):
+        if not (math.isfinite(n) and n >= 1 - 1e-9) or abs(n - round(n)) > 1e-9 * max(1.0, n):
             raise ValueError(f"tile ({self.tile} m) must be a whole multiple of cell ({self.cell} m)")
         if "morphology" in self.products:
             self.morphology_params().check_grid(self.tile, self.cell)  # OptionError names morphology.cell
@@ -400,6 +405,8 @@ class JobSpec(_Strict):
             raise SpecError(errors_of(exc), source) from None
         except RecursionError:
             raise SpecError([("<spec>", "nested too deep")], source) from None
+        except ArithmeticError as exc:  # a validator's arithmetic on an extreme (tiny) number
+            raise SpecError([("<spec>", f"a number is out of range: {exc}")], source) from None
 
 
 def errors_of(exc: ValidationError) -> list[tuple[str, str]]:
