@@ -322,9 +322,15 @@ def products_router(service) -> APIRouter:
 def health_router(service) -> APIRouter:
     r = APIRouter(tags=["service"])
 
-    @r.get("/health", summary="Liveness (no token needed)")
+    @r.get("/health", summary="Liveness of the service, its job runners and its scheduler (no token needed)",
+           description="200 with status 'ok', or 503 with status 'degraded' and the problems named (a dead "
+                       "runner or scheduler thread). Lists each schedule's last and next run, and as warnings "
+                       "the schedules whose last fire failed.",
+           responses={503: {"description": _DESCRIPTIONS[503]}})
     def health():
-        return {"status": "ok", "api": API_VERSION, "running": service.started}
+        h = service.health()
+        h["api"] = API_VERSION
+        return JSONResponse(h, status_code=200 if h["status"] == "ok" else 503)
 
     return r
 

@@ -22,6 +22,14 @@ Either way the slots are consumed: a schedule never runs more than once per tick
 up. A schedule seen for the first time starts from now (it does not fire for slots before
 it existed). A fire whose output is still being written by the previous run is skipped and
 logged (:class:`~service.errors.OutputBusyError`), not queued behind it.
+
+Nothing silent
+--------------
+A cron expression that never fires (``0 0 30 2 *``, 30 February) is refused when the config
+is read. Whatever goes wrong with one schedule (its job file vanished, its rescan failed,
+the store hiccupped) is recorded as that schedule's error and the others go on; the
+thread's loop itself survives any exception, and :meth:`Scheduler.health` says whether
+it is alive (its last tick is recent), with each schedule's last and next run.
 """
 from __future__ import annotations
 
@@ -35,7 +43,7 @@ from datetime import datetime
 from typing import Callable, Literal
 from zoneinfo import ZoneInfo, ZoneInfoNotFoundError
 
-from croniter import croniter
+from croniter import CroniterBadDateError, croniter
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 log = logging.getLogger(__name__)
@@ -68,6 +76,11 @@ class ScheduleSpec(BaseModel):
     def _cron(cls, v):
         if not croniter.is_valid(v):
             raise ValueError(f"invalid cron expression {v!r}")
+        try:
+            croniter(v, datetime.now(ZoneInfo("UTC")), ret_type=datetime).get_next()
+        except CroniterBadDateError:
+            raise ValueError(f"cron expression {v!r} never fires (no such date, e.g. 30 February or "
+                             f"31 April)") from None
         return v
 
     @field_validator("timezone")
@@ -143,6 +156,10 @@ class Scheduler:
         self.clock = clock
         self.grace = grace
         self.history: list[Firing] = []
+        self.errors: dict[str, str] = {}  # schedule -> its latest error, until it fires cleanly
+        self.last_tick: float | None = None
+        self.max_sleep = 30.0
+        self.thread: threading.Thread | None = None  # the service's scheduler thread, once started
 
     def _key(self, s: ScheduleSpec) -> str:
         return f"schedule:{s.name}:last"
@@ -152,37 +169,55 @@ class Scheduler:
         return None if v is None else float(v)
 
     def tick(self, now: float | None = None) -> list[Firing]:
+        """Fire every schedule that is due. One schedule's failure is recorded as its own
+        ``error`` firing (and in :attr:`errors`); it never stops the others."""
         now = self.clock() if now is None else now
+        self.last_tick = now
         out = []
         for s in self.schedules:
             if not s.enabled:
                 continue
-            last = self.last(s)
-            if last is None:  # new schedule: start from now
-                self.store.set_meta(self._key(s), repr(now))
-                continue
-            if s.next_after(last) > now:
-                continue
-            latest = s.latest_at_or_before(now)
-            missed = self._count_between(s, last, latest)
-            late = now - latest > self.grace
-            self.store.set_meta(self._key(s), repr(latest))  # consumed whatever happens next
-            if late and s.missed == "skip":
-                f = Firing(s.name, latest, now, "skipped", True, missed, error="missed while the service was down")
-            else:
-                try:
-                    job_id = self.submit(s, latest)
-                    f = Firing(s.name, latest, now, "submitted", late, missed if late else 0, job_id=job_id)
-                except Exception as exc:  # noqa: BLE001 - a failed fire is logged, the scheduler goes on
-                    outcome = "skipped" if type(exc).__name__ == "OutputBusyError" else "error"
-                    f = Firing(s.name, latest, now, outcome, late, missed if late else 0,
-                               error=f"{type(exc).__name__}: {exc}")
-            log.log(logging.WARNING if f.error else logging.INFO, "schedule %s: %s%s", s.name, f.outcome,
-                    f" ({f.error})" if f.error else f" job {f.job_id}")
-            self.store.set_meta(f"schedule:{s.name}:last_firing", json.dumps(f.to_dict()))
-            self.history.append(f)
-            out.append(f)
+            try:
+                f = self._tick_one(s, now)
+            except Exception as exc:  # noqa: BLE001 - the store, the clock, croniter...
+                log.exception("schedule %s: tick failed", s.name)
+                f = Firing(s.name, now, now, "error", False, 0, error=f"{type(exc).__name__}: {exc}")
+                self.errors[s.name] = f.error
+                self.history.append(f)
+            if f is not None:
+                out.append(f)
         return out
+
+    def _tick_one(self, s: ScheduleSpec, now: float) -> Firing | None:
+        last = self.last(s)
+        if last is None:  # new schedule: start from now
+            self.store.set_meta(self._key(s), repr(now))
+            return None
+        if s.next_after(last) > now:
+            return None
+        latest = s.latest_at_or_before(now)
+        missed = self._count_between(s, last, latest)
+        late = now - latest > self.grace
+        self.store.set_meta(self._key(s), repr(latest))  # consumed whatever happens next
+        if late and s.missed == "skip":
+            f = Firing(s.name, latest, now, "skipped", True, missed, error="missed while the service was down")
+        else:
+            try:
+                job_id = self.submit(s, latest)
+                f = Firing(s.name, latest, now, "submitted", late, missed if late else 0, job_id=job_id)
+            except Exception as exc:  # noqa: BLE001 - a failed fire is logged, the scheduler goes on
+                outcome = "skipped" if type(exc).__name__ == "OutputBusyError" else "error"
+                f = Firing(s.name, latest, now, outcome, late, missed if late else 0,
+                           error=f"{type(exc).__name__}: {exc}")
+        log.log(logging.WARNING if f.error else logging.INFO, "schedule %s: %s%s", s.name, f.outcome,
+                f" ({f.error})" if f.error else f" job {f.job_id}")
+        if f.outcome == "error":
+            self.errors[s.name] = f.error
+        else:
+            self.errors.pop(s.name, None)
+        self.history.append(f)
+        self.store.set_meta(f"schedule:{s.name}:last_firing", json.dumps(f.to_dict()))
+        return f
 
     @staticmethod
     def _count_between(s: ScheduleSpec, last: float, latest: float, cap: int = 10_000) -> int:
@@ -200,27 +235,54 @@ class Scheduler:
         times = []
         for s in self.schedules:
             if s.enabled:
-                last = self.last(s)
-                times.append(s.next_after(max(now, last) if last is not None else now))
+                try:
+                    last = self.last(s)
+                    times.append(s.next_after(max(now, last) if last is not None else now))
+                except Exception as exc:  # noqa: BLE001 - this schedule is broken; the others are not
+                    self.errors[s.name] = f"{type(exc).__name__}: {exc}"
         return min(times) if times else None
 
     def status(self, now: float | None = None) -> list[dict]:
+        """Each schedule: its cron, its last slot and firing (outcome, job, error) and its next run."""
         now = self.clock() if now is None else now
         out = []
         for s in self.schedules:
-            lf = self.store.get_meta(f"schedule:{s.name}:last_firing")
-            out.append({"name": s.name, "cron": s.cron, "timezone": s.timezone, "missed": s.missed,
-                        "enabled": s.enabled, "last_slot": self.last(s), "next": s.next_after(now),
-                        "last_firing": json.loads(lf) if lf else None})
+            d = {"name": s.name, "cron": s.cron, "timezone": s.timezone, "missed": s.missed, "enabled": s.enabled,
+                 "last_slot": None, "next": None, "last_firing": None, "error": self.errors.get(s.name)}
+            try:
+                d["last_slot"] = self.last(s)
+                lf = self.store.get_meta(f"schedule:{s.name}:last_firing")
+                d["last_firing"] = json.loads(lf) if lf else None
+                d["next"] = s.next_after(now) if s.enabled else None
+            except Exception as exc:  # noqa: BLE001 - shown, never a 500
+                d["error"] = f"{type(exc).__name__}: {exc}"
+            out.append(d)
         return out
 
-    def run(self, stop: threading.Event, max_sleep: float = 30.0) -> None:
-        """Tick until ``stop`` is set (the service's scheduler thread)."""
+    def health(self, now: float | None = None) -> dict:
+        """Whether the scheduler thread is alive and ticking, and every schedule's status.
+
+        ``ok`` is False when schedules are configured and the thread is dead, or has not ticked
+        for three sleep periods (a tick hangs)."""
+        now = self.clock() if now is None else now
+        alive = self.thread is not None and self.thread.is_alive()
+        stale = self.last_tick is not None and now - self.last_tick > 3 * self.max_sleep + 5
+        enabled = any(s.enabled for s in self.schedules)
+        return {"ok": not enabled or (alive and not stale), "thread_alive": alive, "last_tick": self.last_tick,
+                "schedules": self.status(now)}
+
+    def run(self, stop: threading.Event, max_sleep: float | None = None) -> None:
+        """Tick until ``stop`` is set (the service's scheduler thread). Nothing ends the loop but
+        ``stop``: an exception is logged and the next tick comes as usual."""
+        if max_sleep is not None:
+            self.max_sleep = max_sleep
         while not stop.is_set():
+            wait = self.max_sleep
             try:
                 self.tick()
+                nxt = self.next_wakeup()
+                if nxt is not None:
+                    wait = min(self.max_sleep, max(0.05, nxt - self.clock()))
             except Exception:  # noqa: BLE001
                 log.exception("scheduler tick failed")
-            nxt = self.next_wakeup()
-            wait = max_sleep if nxt is None else min(max_sleep, max(0.05, nxt - self.clock()))
             stop.wait(wait)

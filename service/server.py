@@ -252,8 +252,31 @@ class Service:
         if self.scheduler.schedules:
             t = threading.Thread(target=self.scheduler.run, args=(self._stop,), name="pointmill-scheduler",
                                  daemon=True)
+            self.scheduler.thread = t
             t.start()
             self._threads.append(t)
+
+    def health(self) -> dict:
+        """Liveness of the parts that must not die silently: the job runner threads and the
+        scheduler thread (with each schedule's last and next run). ``status`` is ``ok`` only when
+        every started part is alive; otherwise ``degraded``, with the ``problems`` named. A
+        schedule whose last fire failed is listed under ``warnings``."""
+        problems = []
+        runners = [t for t in self._threads if t.name.startswith("pointmill-runner-")]
+        alive = sum(t.is_alive() for t in runners)
+        if self.started and alive < self.settings.concurrent_jobs:
+            problems.append(f"{self.settings.concurrent_jobs - alive} of {self.settings.concurrent_jobs} job runner "
+                            f"thread(s) died")
+        sched = self.scheduler.health()
+        if self.started and not sched["ok"]:
+            problems.append("the scheduler thread is dead: no schedule fires" if not sched["thread_alive"]
+                            else "the scheduler thread has not ticked for a while")
+        # a schedule whose last fire failed is a warning: the service itself is fine
+        warnings = [f"schedule {d['name']}: {d['error']}" for d in sched["schedules"] if d.get("error")]
+        return {"status": "degraded" if problems else "ok", "running": self.started, "problems": problems,
+                "warnings": warnings,
+                "runners": {"alive": alive, "expected": self.settings.concurrent_jobs if self.started else 0},
+                "scheduler": sched}
 
     def _warm_up(self) -> None:
         try:
