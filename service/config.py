@@ -66,7 +66,9 @@ class Settings(BaseSettings):
 
     host: str = Field("127.0.0.1", description="address the HTTP API listens on")
     port: int = Field(8000, ge=0, le=65535, description="port of the HTTP API (0: any free port)")
-    store: str = Field("pointmill-service.sqlite", description="job store: SQLite path, sqlite:///PATH or :memory:")
+    store: str = Field("pointmill-service.sqlite", description=(
+        "job store: a SQLite path (or sqlite:///PATH), a PostgreSQL URL (postgresql://USER@HOST:PORT/DB), "
+        "or :memory:"))
     scheduler: str | None = Field(None, description="Dask scheduler to join (tcp://HOST:PORT); default a LocalCluster")
     n_workers: int | None = Field(None, ge=1, description="LocalCluster worker processes (default: one per core)")
     max_in_flight: int | None = Field(None, ge=1, description="chunks in flight per job (default 2 per worker thread)")

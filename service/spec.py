@@ -115,7 +115,8 @@ MAX_MAGNITUDE = 1e15  # no option or coordinate means a larger number (metres, c
 
 
 def bad_values(data, max_depth: int = MAX_DEPTH) -> list[tuple[str, str]]:
-    """Non-finite numbers (NaN, ±Infinity) anywhere in ``data``, and nesting deeper than ``max_depth``.
+    """Non-finite or absurdly large numbers, text with NUL, and nesting deeper than ``max_depth``,
+    anywhere in ``data``.
 
     Iterative, so that a hostile document cannot exhaust the stack; each is (field, message).
     """
@@ -123,7 +124,9 @@ def bad_values(data, max_depth: int = MAX_DEPTH) -> list[tuple[str, str]]:
     stack = [("", data, 0)]
     while stack and len(out) < 20:
         path, v, depth = stack.pop()
-        if isinstance(v, float) and not math.isfinite(v):
+        if isinstance(v, str) and "\x00" in v:
+            out.append((path or "<spec>", "text with a NUL character"))
+        elif isinstance(v, float) and not math.isfinite(v):
             out.append((path or "<spec>", f"{v} is not a finite number"))
         elif isinstance(v, (int, float)) and not isinstance(v, bool) and abs(v) > MAX_MAGNITUDE:
             shown = (f"{v:.6g}" if isinstance(v, float) else str(v) if abs(v) < 10**24
@@ -135,7 +138,8 @@ def bad_values(data, max_depth: int = MAX_DEPTH) -> list[tuple[str, str]]:
                 continue
             items = v.items() if isinstance(v, dict) else enumerate(v)
             for k, x in items:
-                stack.append((f"{path}.{k}" if path else str(k), x, depth + 1))
+                k = str(k).replace("\x00", "\\0")
+                stack.append((f"{path}.{k}" if path else k, x, depth + 1))
     return out
 
 

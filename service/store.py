@@ -1,6 +1,6 @@
 """The durable store of jobs and of each job's per-chunk ledger: the interface, its records,
-and an in-memory double for unit tests. The SQLite backend lives in :mod:`service.sqlstore`
-(all SQL is there); a PostgreSQL backend would implement the same two classes.
+and an in-memory double for unit tests. The SQLite backend lives in :mod:`service.sqlstore`,
+the PostgreSQL one in :mod:`service.pgstore` (each holds all of its SQL).
 
 A job is ``queued`` → ``running`` → one of ``succeeded``, ``partial``, ``failed``,
 ``cancelled``. Two jobs that are queued or running at the same time may not write the
@@ -336,14 +336,19 @@ class MemoryStore(Store):
 
 
 def open_store(url: str | Path | None) -> Store:
-    """``None`` or ``":memory:"`` → MemoryStore; a path or ``sqlite:///path`` → SQLiteStore."""
+    """``None`` or ``":memory:"`` → MemoryStore; a path or ``sqlite:///path`` → SQLiteStore;
+    ``postgresql://...`` (or ``postgres://``) → PostgresStore."""
     if url is None or str(url) == ":memory:":
         return MemoryStore()
     s = str(url)
+    if s.startswith(("postgresql://", "postgres://")):
+        from .pgstore import PostgresStore
+
+        return PostgresStore(s)
     if s.startswith("sqlite:///"):
         s = s[len("sqlite:///"):]
     elif "://" in s:
-        raise ValueError(f"unsupported store URL {url!r} (only SQLite for now)")
+        raise ValueError(f"unsupported store URL {url!r} (a SQLite path, sqlite:///PATH or postgresql://...)")
     from .sqlstore import SQLiteStore
 
     return SQLiteStore(s)

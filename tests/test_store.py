@@ -16,14 +16,32 @@ from pointmill.service.machine import ChunkState, JobState
 from pointmill.service.sqlstore import SQLiteStore
 from pointmill.service.store import JobRecord, MemoryStore, normalise_output, open_store
 
+try:  # tests/ is a package
+    from tests.pg import fresh_database, postgres, postgres_url  # noqa: F401  (fixtures)
+except ModuleNotFoundError:  # tests/ on sys.path
+    from pg import fresh_database, postgres, postgres_url  # noqa: F401
+
 SPEC = {"catalog": "/c.sqlite", "output": "/o.zarr", "crs": "EPSG:25832"}
 
 
-@pytest.fixture(params=["memory", "sqlite"])
+@pytest.fixture(params=["memory", "sqlite", "postgresql"])
 def store(request, tmp_path):
-    s = MemoryStore() if request.param == "memory" else SQLiteStore(tmp_path / "svc.sqlite")
+    if request.param == "memory":
+        s = MemoryStore()
+    elif request.param == "sqlite":
+        s = SQLiteStore(tmp_path / "svc.sqlite")
+    else:
+        s = open_store(request.getfixturevalue("postgres_url"))
     yield s
     s.close()
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def durable(request, tmp_path):
+    """How to open (and reopen) a durable store: a URL for each backend."""
+    if request.param == "sqlite":
+        return f"sqlite:///{tmp_path / 'svc.sqlite'}"
+    return request.getfixturevalue("postgres_url")
 
 
 def test_job_lifecycle(store, tmp_path):
@@ -217,4 +235,127 @@ def test_normalise_output_and_open_store(tmp_path):
     assert normalise_output(str(tmp_path / "a" / ".." / "b.zarr")) == str(tmp_path / "b.zarr")
     assert isinstance(open_store(None), MemoryStore)
     with pytest.raises(ValueError, match="unsupported"):
-        open_store("postgresql://x/y")
+        open_store("mysql://x/y")
+
+
+# -- durable backends: SQLite and PostgreSQL alike ----------------------------------------------------
+def test_durable_store_survives_reopen(durable, tmp_path):
+    s = open_store(durable)
+    j = s.create_job(SPEC, output=str(tmp_path / "a.zarr"), owner="ci")
+    s.claim()
+    s.ledger(j.id).start("t_0_0", "fp")
+    s.set_meta("schedule:x:last", "1.5")
+    s.close()
+    s2 = open_store(durable)  # another process would do the same
+    assert s2.get_job(j.id).state is JobState.RUNNING and s2.get_job(j.id).owner == "ci"
+    assert s2.ledger(j.id).lookup(["t_0_0"])["t_0_0"].attempts == 1
+    assert s2.get_meta("schedule:x:last") == "1.5"
+    s2.close()
+
+
+def test_durable_commits_survive_sigkill(durable, tmp_path):
+    code = textwrap.dedent(f"""
+        import os, signal
+        from pointmill.service.store import open_store
+        from pointmill.service.machine import ChunkState
+        s = open_store({durable!r})
+        j = s.create_job({{}}, output={str(tmp_path / 'k.zarr')!r})
+        s.claim()
+        led = s.ledger(j.id)
+        for i in range(20):
+            led.start(f"t_{{i}}_0", "fp")
+            led.finish(f"t_{{i}}_0", ChunkState.DONE, points=i)
+        print(j.id, flush=True)
+        os.kill(os.getpid(), signal.SIGKILL)
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    jid = proc.stdout.split()[0]
+    s = open_store(durable)
+    assert s.get_job(jid).state is JobState.RUNNING
+    assert s.ledger(jid).counts() == {"done": 20}
+    assert sum(r.points for r in s.ledger(jid).chunks()) == sum(range(20))
+    s.close()
+
+
+def test_durable_concurrent_submissions_on_one_output_one_wins(durable, tmp_path):
+    open_store(durable).close()
+    results = []
+    barrier = threading.Barrier(6)
+
+    def submit():
+        s = open_store(durable)
+        barrier.wait()
+        try:
+            results.append(s.create_job(SPEC, output=str(tmp_path / "same.zarr")).id)
+        except OutputBusyError as exc:
+            results.append(exc)
+        finally:
+            s.close()
+
+    threads = [threading.Thread(target=submit) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sum(isinstance(r, str) for r in results) == 1
+    assert sum(isinstance(r, OutputBusyError) for r in results) == 5
+
+
+def test_durable_concurrent_claims_never_take_one_job_twice(durable, tmp_path):
+    s = open_store(durable)
+    ids = {s.create_job(SPEC, output=str(tmp_path / f"{i}.zarr")).id for i in range(12)}
+    s.close()
+    got, barrier = [], threading.Barrier(4)
+
+    def runner():
+        st = open_store(durable)
+        barrier.wait()
+        while (job := st.claim()) is not None:
+            got.append(job.id)
+        st.close()
+
+    threads = [threading.Thread(target=runner) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert sorted(got) == sorted(ids)  # each exactly once
+
+
+def test_durable_refuses_a_newer_schema(durable):
+    s = open_store(durable)
+    s.set_meta("schema_version", "99")
+    s.close()
+    with pytest.raises(RuntimeError, match="schema version 99"):
+        open_store(durable)
+
+
+def test_odd_keys_and_values(store, tmp_path):
+    """What the HTTP API can send: NUL and non-ASCII in ids, names and errors."""
+    with pytest.raises(JobNotFoundError):
+        store.get_job("a\x00b")
+    with pytest.raises(JobNotFoundError):
+        store.ledger("\x00")
+    j = store.create_job({"name": "é\x00"}, output=str(tmp_path / "ü.zarr"), name="naïve", owner="bob")
+    led = store.ledger(j.id)
+    led.start("t_0_0", "fp")
+    led.finish("t_0_0", ChunkState.FAILED, error="UnicodeError: é")
+    assert led.lookup(["t_0_0"])["t_0_0"].error == "UnicodeError: é"
+    assert store.get_job(j.id).spec == {"name": "é\x00"} and store.get_job(j.id).name == "naïve"
+
+
+def test_config_selects_the_backend_by_url(postgres_url, tmp_path):
+    from pointmill.service.config import load_settings
+    from pointmill.service.pgstore import PostgresStore
+    from pointmill.service.server import Service
+
+    cfg = tmp_path / "service.toml"
+    cfg.write_text(f'store = "{postgres_url}"\n')
+    svc = Service(load_settings(cfg))
+    assert isinstance(svc.store, PostgresStore) and svc.store.list_jobs() == []
+    svc.store.close()
+    cfg.write_text('store = "svc.sqlite"\n')
+    svc = Service(load_settings(cfg))
+    assert isinstance(svc.store, SQLiteStore) and svc.store.path == str(tmp_path / "svc.sqlite")
+    svc.store.close()
