@@ -49,6 +49,8 @@ services:
       POINTMILL_SCHEDULER: tcp://scheduler:8786
       POINTMILL_STORE: /var/lib/pointmill/service.sqlite
       POINTMILL_TOKENS_FILE: /etc/pointmill/tokens.json
+      POINTMILL_INPUT_ROOTS: '["/data"]'    # read only under /data, write only under /out
+      POINTMILL_OUTPUT_ROOTS: '["/out"]'
     depends_on:
       scheduler:
         condition: service_healthy

@@ -10,6 +10,8 @@ data:
     store = "/var/lib/pointmill/service.sqlite"
     scheduler = "tcp://pointmill-scheduler:8786"
     tokens_file = "/etc/pointmill/tokens/tokens.json"
+    input_roots = ["/data"]          # the shared volume: catalogues, LiDAR, job files
+    output_roots = ["/data"]         # and the mosaics
     max_attempts = 3
     retry_delay = 2.0
 
