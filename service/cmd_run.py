@@ -111,7 +111,8 @@ def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=No
                progress=None if quiet else ConsoleProgress(interval=2.0), report_path=report_path)
 
 
-def print_report(report, out=sys.stdout):
+def print_report(report, out=None):
+    out = out or sys.stdout  # looked up now: the stream at import time may be gone (pytest's capture)
     print(f"state: {report.state.value}; {report.complete}/{report.total} chunks "
           f"({report.done} computed, {report.empty} empty, {report.skipped} already done, {report.failed} failed); "
           f"{report.points:,} points in {report.elapsed:.1f} s ({report.points_per_s / 1e6:.2f} M points/s)",
