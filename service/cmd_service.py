@@ -26,6 +26,8 @@ def register(sub):
     s.add_argument("--scheduler", help="Dask scheduler to join (default: a LocalCluster)")
     s.add_argument("--workers", type=int, dest="n_workers", help="LocalCluster worker processes")
     s.add_argument("--no-auth", action="store_true", help="accept requests without a token (trusted loopback only)")
+    s.add_argument("--dashboard", action="store_true",
+                   help="serve the Dask dashboard of the service's own LocalCluster, on --host (port: dashboard_port)")
     s.set_defaults(func=cmd_serve)
 
     p = sub.add_parser("submit", help="submit a job file to the service")
@@ -55,7 +57,8 @@ def register(sub):
 
     t = sub.add_parser("token", help="create an API token (its hash goes into the tokens file)")
     t.add_argument("name", help="who the token is for")
-    t.add_argument("--scopes", default="read,submit", help="comma-separated: read, submit (default both)")
+    t.add_argument("--scopes", default="read,submit",
+                   help="comma-separated: read, submit, admin (default read,submit; admin: cancel anyone's jobs)")
     t.add_argument("--tokens-file", help="tokens file (default: the config's tokens_file)")
     t.add_argument("--config", help="service config file")
     t.set_defaults(func=cmd_token)
@@ -77,6 +80,8 @@ def cmd_serve(args) -> int:
                  "n_workers": args.n_workers}
     if args.no_auth:
         overrides["auth"] = False
+    if args.dashboard:
+        overrides["dashboard"] = True
     settings = load_settings(args.config, **overrides)
     if settings.auth and not settings.all_tokens():
         print("pointmill: warning: no token is configured; every request will be refused "
@@ -162,7 +167,11 @@ def cmd_token(args) -> int:
     if path is None:
         print("pointmill: error: give --tokens-file or set tokens_file in the service config", file=sys.stderr)
         return 2
-    token = add_token(path, args.name, [s.strip() for s in args.scopes.split(",") if s.strip()])
+    try:
+        token = add_token(path, args.name, [s.strip() for s in args.scopes.split(",") if s.strip()])
+    except ValueError as exc:  # unknown scope, name taken
+        print(f"pointmill: error: {exc}", file=sys.stderr)
+        return 2
     print(token)
     print(f"(stored hashed in {path}; this is the only time the token is shown)", file=sys.stderr)
     return 0
