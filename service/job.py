@@ -96,14 +96,13 @@ def _existing_layout(spec: JobSpec, grid: TileGrid, layout: MosaicLayout | None,
     are processing options other than those the mosaic was made with. ``layout`` is None when
     the catalogue holds no usable file any more.
     """
-    from pathlib import Path
+    from pointmill.workers.store import open_store
+    from pointmill.workers.writer import read_attrs
 
-    if not Path(spec.output).exists():
+    if not open_store(spec.output).exists():
         return None
-    import zarr
-
     try:
-        attrs = dict(zarr.open_group(spec.output, mode="r").attrs)
+        attrs = read_attrs(spec.output)
     except Exception as exc:
         raise SpecError([("output", f"mode = 'incremental' updates an existing mosaic, but {spec.output} cannot be "
                                     f"opened as one: {exc}")]) from None
