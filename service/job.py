@@ -96,15 +96,15 @@ def _existing_layout(spec: JobSpec, grid: TileGrid, layout: MosaicLayout | None,
     job finishes the same job, so any other layout is refused. ``layout`` is None when the
     catalogue holds no usable file any more.
     """
+    from pointmill.workers.writer import read_attrs
+
     from .modes import option_mismatches, output_state
 
     if output_state(spec.output) == "absent":
         return None
-    import zarr
-
     what = "an incremental update" if spec.mode == "incremental" else "a resumed job"
     try:
-        attrs = dict(zarr.open_group(spec.output, mode="r").attrs)
+        attrs = read_attrs(spec.output)
     except Exception as exc:
         raise SpecError([("output", f"mode = '{spec.mode}' writes into an existing mosaic, but {spec.output} cannot "
                                     f"be opened as one: {exc}")]) from None

@@ -55,28 +55,21 @@ MODES_HELP = ("mode = 'resume' finishes it (tiles done from the same inputs are 
 # -- what is at the output -------------------------------------------------------------------
 def output_state(output: str) -> str:
     """``"absent"`` (nothing, or an empty folder), ``"mosaic"`` (a pointmill mosaic) or ``"other"``."""
-    if "://" in output:
-        try:
-            import zarr
+    from pointmill.workers.writer import read_attrs
 
-            g = zarr.open_group(output, mode="r")
-        except Exception:  # noqa: BLE001 - nothing there (object stores have no folders)
+    if "://" not in output:
+        p = Path(output)
+        if not p.exists() and not p.is_symlink():
             return "absent"
-        return "mosaic" if "pointmill:layout" in g.attrs else "other"
-    p = Path(output)
-    if not p.exists() and not p.is_symlink():
-        return "absent"
-    if p.is_dir() and not p.is_symlink():
+        if p.is_symlink() or not p.is_dir():
+            return "other"
         if not any(p.iterdir()):
             return "absent"
-        meta = p / "zarr.json"
-        if meta.is_file():
-            try:
-                attrs = json.loads(meta.read_text()).get("attributes") or {}
-            except (OSError, ValueError):
-                return "other"
-            return "mosaic" if "pointmill:layout" in attrs else "other"
-    return "other"
+    try:
+        attrs = read_attrs(output)  # Zarr v2 or v3, local or behind a URL
+    except Exception:  # noqa: BLE001 - not a Zarr group (or nothing at a URL: object stores have no folders)
+        return "absent" if "://" in output else "other"
+    return "mosaic" if "pointmill:layout" in attrs else "other"
 
 
 def check_mode(spec: JobSpec) -> str:
