@@ -106,6 +106,9 @@ def _http_error(request: Request, exc: StarletteHTTPException):
     """Starlette's own errors (unknown path, method not allowed) in the API's error shape. A 405
     lists every method of the path in ``Allow`` (Starlette names only the first route's)."""
     headers = dict(exc.headers or {})
+    if exc.status_code == 400 and "parsing the body" in str(exc.detail):
+        # FastAPI could not decode a model-typed body (not UTF-8, not JSON): the same 422 as POST /jobs
+        return _pointmill_error(request, SpecError([("<body>", "not UTF-8 JSON")], "request"))
     if exc.status_code == 405:
         import re
 

@@ -265,7 +265,7 @@ def exports_router(service, runner: ExportRunner):
     from fastapi import APIRouter, Depends, Query
     from fastapi.responses import FileResponse
 
-    from .api import scope_dependency
+    from .api import error_responses, scope_dependency
     from .auth import Principal
 
     r = APIRouter(tags=["exports"])
@@ -273,25 +273,26 @@ def exports_router(service, runner: ExportRunner):
     submit = scope_dependency(service, "submit")
 
     @r.post("/exports", status_code=202, summary="Export a finished job's mosaic (runs in the background)",
-            responses={409: {"description": "the job has not finished"},
-                       422: {"description": "an invalid request; the bad field is named"}})
+            responses=error_responses(401, 403, 404, 409, 422))
     def post_export(req: ExportRequest, who: Principal = Depends(submit)):
         return runner.submit(req, owner=who.name).view()
 
-    @r.get("/exports", summary="Exports, newest first")
+    @r.get("/exports", summary="Exports, newest first", responses=error_responses(401, 403, 422))
     def list_exports(limit: int = Query(100, ge=1, le=10_000), who: Principal = Depends(read)):
         return {"exports": [e.view() for e in runner.list(limit)]}
 
-    @r.get("/exports/{export_id}", summary="An export: state, files, error")
+    @r.get("/exports/{export_id}", summary="An export: state, files, error", responses=error_responses(401, 403, 404))
     def get_export(export_id: str, who: Principal = Depends(read)):
         return runner.get(export_id).view()
 
-    @r.get("/exports/{export_id}/file", summary="The export's main file", response_class=FileResponse)
+    @r.get("/exports/{export_id}/file", summary="The export's main file", response_class=FileResponse,
+           responses=error_responses(401, 403, 404, 409))
     def get_main_file(export_id: str, who: Principal = Depends(read)):
         p = runner.file(export_id)
         return FileResponse(p, filename=p.name)
 
-    @r.get("/exports/{export_id}/files/{name:path}", summary="One file of the export", response_class=FileResponse)
+    @r.get("/exports/{export_id}/files/{name:path}", summary="One file of the export", response_class=FileResponse,
+           responses=error_responses(401, 403, 404, 409))
     def get_file(export_id: str, name: str, who: Principal = Depends(read)):
         p = runner.file(export_id, name)
         return FileResponse(p, filename=Path(name).name)

@@ -187,7 +187,7 @@ class Tiles:
 
 
 def viewer_router(service, tiles: Tiles) -> APIRouter:
-    from .api import scope_dependency
+    from .api import error_responses, scope_dependency
 
     r = APIRouter()
     read = scope_dependency(service, "read")
@@ -206,13 +206,14 @@ def viewer_router(service, tiles: Tiles) -> APIRouter:
         return HTMLResponse(html, headers={"Content-Security-Policy": VIEWER_CSP, "Cache-Control": "no-cache",
                                            "Referrer-Policy": "no-referrer"})
 
-    @r.get("/tiles/{job_id}", tags=["map"], summary="The job's map layers: extent, zoom range, default styles")
+    @r.get("/tiles/{job_id}", tags=["map"], summary="The job's map layers: extent, zoom range, default styles",
+           responses=error_responses(401, 403, 404, 409))
     def get_layers(job_id: str, who: Principal = Depends(read)):
         return tiles.layers(job_id)
 
     @r.get("/tiles/{job_id}/{product}/{z}/{x}/{y}.png", tags=["map"], response_class=Response,
            summary="An XYZ tile (256 px, Web Mercator) of a layer, or of '<dsm|dtm>_hillshade'",
-           responses={200: {"content": {"image/png": {}}}, 404: {"description": "no such job, layer or tile"}})
+           responses={200: {"content": {"image/png": {}}}, **error_responses(401, 403, 404, 409, 422)})
     def get_tile(job_id: str, product: str, z: int, x: int, y: int,
                  cmap: str | None = Query(None, description="a matplotlib colour map (default: the layer's)"),
                  vmin: float | None = Query(None), vmax: float | None = Query(None),
@@ -225,7 +226,8 @@ def viewer_router(service, tiles: Tiles) -> APIRouter:
         return Response(png, media_type="image/png",
                         headers={"Cache-Control": cc, "X-Mosaic-Version": version, "X-Cache": "hit" if hit else "miss"})
 
-    @r.get("/point/{job_id}", tags=["map"], summary="Every layer's value at a point (DSM, DTM, CHM, λp, λf...)")
+    @r.get("/point/{job_id}", tags=["map"], summary="Every layer's value at a point (DSM, DTM, CHM, λp, λf...)",
+           responses=error_responses(401, 403, 404, 409, 422))
     def get_point(job_id: str, lon: float | None = Query(None, ge=-180, le=180),
                   lat: float | None = Query(None, ge=-90, le=90),
                   x: float | None = Query(None, description="x in the mosaic CRS (instead of lon/lat)"),
