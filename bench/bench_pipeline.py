@@ -12,7 +12,7 @@ run, with medians over --repeat runs:
   chunk in this process (service.job.run_serial), and the per-stage seconds;
 * with ``morphology`` in --products, also the same job without it, in each run, and
   the time the morphology layers add (target: <= 30 %);
-* dask: the same job through `pointmill run` machinery on a LocalCluster of --workers
+* dask: the same job through the one job path (``pointmill.service.jobs.run``, as `pointmill run`) on a LocalCluster of --workers
   single-threaded processes (wall time, cluster start excluded).
 
 It prints points, wall times, points/s per worker, and the ratios serial/decode (the
@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     from pointmill.catalog.db import Catalog
     from pointmill.catalog.scan import scan
     from pointmill.service.job import prepare_job, run_serial
-    from pointmill.service.runner import run_job
+    from pointmill.service.jobs import run as run_job_path
     from pointmill.service.spec import JobSpec
     from pointmill.workers import reader
 
@@ -131,7 +131,7 @@ def main(argv=None) -> int:
                 spec = JobSpec.parse({**base, "output": str(work / f"dask{i}.zarr")})
                 prepared = prepare_job(spec)
                 t0 = time.perf_counter()
-                rep = run_job(spec, prepared=prepared, client=client)
+                rep = run_job_path(spec, prepared=prepared, client=client)  # the one job path
                 dsk.append(time.perf_counter() - t0)
                 assert rep.state.value == "succeeded", rep.failures
                 print(f"run {i}: dask wall {dsk[-1]:.2f} s on {args.workers} workers", file=sys.stderr)

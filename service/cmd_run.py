@@ -4,7 +4,6 @@ from __future__ import annotations
 import json
 import logging
 import sys
-from collections import Counter
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -40,46 +39,15 @@ def register(sub):
     d.set_defaults(func=cmd_demo)
 
 
-def spec_from_inputs(inputs, out, *, crs=None, assume_crs=None, cell=1.0, tile=500.0, products=None):
-    """Scan ``inputs`` into a catalogue beside ``out`` and build the job spec of the common case."""
-    from pointmill.catalog.db import Catalog
-    from pointmill.catalog.scan import scan
-
+def spec_from_inputs(inputs, out, **options):
+    """:func:`pointmill.service.jobs.spec_from_inputs`, with the scan's progress and quarantines printed."""
     from .cmd_catalog import _progress_printer
-    from .spec import JobSpec, SpecError
+    from .jobs import spec_from_inputs as build
 
-    out = Path(out).resolve()
-    db = out.with_name(out.name.removesuffix(".zarr") + ".catalog.sqlite")
-    with Catalog(db) as cat:
-        res = scan(cat, inputs, assume_crs=assume_crs, progress=_progress_printer())
-        for path, reason in res.quarantined:
-            print(f"quarantined {path}: {reason}", file=sys.stderr)
-        if crs is None:
-            crs = _dominant_crs(cat)
-            if crs is None:
-                raise SpecError([("crs", "no input file has a usable CRS; give --crs and/or --assume-crs")])
-    data = {"catalog": str(db), "output": str(out), "crs": crs, "cell": cell, "tile": tile}
-    if products:
-        data["products"] = products
-    return JobSpec.parse(data, source="command line")
+    def quarantined(path, reason):
+        print(f"quarantined {path}: {reason}", file=sys.stderr)
 
-
-def _dominant_crs(cat) -> str | None:
-    from pyproj import CRS
-
-    counts = Counter()
-    for r in cat.files("ok"):
-        if r.effective_crs:
-            counts[r.effective_crs] += r.point_count
-    if not counts:
-        return None
-    wkt = counts.most_common(1)[0][0]
-    crs = CRS.from_user_input(wkt)
-    code = crs.to_epsg()
-    if code:
-        return f"EPSG:{code}"
-    auth = crs.to_authority()
-    return ":".join(auth) if auth else crs.to_wkt()
+    return build(inputs, out, progress=_progress_printer(), quarantined=quarantined, **options)
 
 
 def load_spec(args):

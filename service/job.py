@@ -15,6 +15,7 @@ from pointmill.catalog.errors import CatalogError
 from pointmill.catalog.grid import MosaicLayout, TileGrid
 from pointmill.catalog.plan import ChunkTask, Plan, catalog_extent, plan_chunks
 
+from .area import job_area
 from .spec import JobSpec, SpecError
 
 log = logging.getLogger(__name__)
@@ -37,23 +38,12 @@ class PreparedJob:
 
 
 def _area_bbox_and_tiles(spec: JobSpec, catalog: Catalog, grid: TileGrid):
-    if spec.area is None:
+    """(bbox in the mosaic CRS, tiles a polygon meets or None) of the job's area (:mod:`.area`)."""
+    area = job_area(spec)
+    if area is None:
         return catalog_extent(catalog, spec.crs), None
-    if isinstance(spec.area, list):
-        return tuple(spec.area), None
-    from shapely.geometry import box, shape
-
-    geom = shape(spec.area)
-    area_crs = spec.area.get("crs") if isinstance(spec.area.get("crs"), str) else None
-    if area_crs:
-        from pyproj import Transformer
-        from shapely.ops import transform
-
-        tr = Transformer.from_crs(area_crs, spec.crs, always_xy=True)
-        geom = transform(tr.transform, geom)
-    layout = MosaicLayout.covering(grid, geom.bounds)
-    tiles = {(ti, tj) for ti, tj in layout.tiles() if box(*grid.tile_bounds(ti, tj)).intersects(geom)}
-    return geom.bounds, tiles
+    area = area.in_crs(spec.crs)
+    return area.bbox, area.tiles(grid)
 
 
 def affected_tiles(catalog: Catalog, layout: MosaicLayout, crs: str, buffer: float, since_scan: int

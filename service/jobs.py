@@ -13,31 +13,104 @@ log = logging.getLogger(__name__)
 
 
 def run(spec, *, scheduler=None, client=None, n_workers=None, progress=None, report_path=None, prepared=None,
-        **runner_options):
+        job_id: str | None = None, **runner_options):
     """Prepare and run ``spec`` (a :class:`~pointmill.service.spec.JobSpec`, a dict or a job file path).
 
-    Returns the :class:`~pointmill.service.runner.JobReport`; the report is also stored in the
-    mosaic's ``pointmill:report`` attribute and, with ``report_path``, written as JSON.
+    ``runner_options`` go to :func:`~pointmill.service.runner.run_job` (ledger, cancel, stop,
+    max_in_flight, policy, chunk_fn...). Returns the :class:`~pointmill.service.report.JobReport`.
+    Unless the job was halted (state ``running``: it resumes later), the report, with ``job_id``
+    when given, is stored in the mosaic's ``pointmill:report`` attribute and, with
+    ``report_path``, written as JSON.
     """
     from .job import prepare_job
+    from .machine import JobState
     from .runner import run_job
-    from .spec import JobSpec
 
-    if isinstance(spec, (str, Path)):
-        spec = JobSpec.from_toml(spec)
-    elif isinstance(spec, dict):
-        spec = JobSpec.parse(spec)
+    spec = as_spec(spec)
     t0 = time.perf_counter()
     if prepared is None:
         prepared = prepare_job(spec)
     report = run_job(spec, prepared=prepared, scheduler=scheduler, client=client, n_workers=n_workers,
                      progress=progress, **runner_options)
     report.elapsed = report.elapsed or (time.perf_counter() - t0)
-    d = report.to_dict()
+    if report.state is JobState.RUNNING:
+        return report
+    d = report_dict(report, job_id)
     save_report(spec.output, d)
     if report_path:
         Path(report_path).write_text(json.dumps(d, indent=2, default=str))
     return report
+
+
+def as_spec(spec):
+    """A :class:`~pointmill.service.spec.JobSpec` from a spec, a dict or a job file path."""
+    from .spec import JobSpec
+
+    if isinstance(spec, (str, Path)):
+        return JobSpec.from_toml(spec)
+    if isinstance(spec, dict):
+        return JobSpec.parse(spec)
+    return spec
+
+
+def report_dict(report, job_id: str | None = None) -> dict:
+    """The report as stored (mosaic attribute, service store, ``--report`` file)."""
+    d = report.to_dict()
+    if job_id is not None:
+        d["job_id"] = job_id
+    return d
+
+
+def spec_from_inputs(inputs, out, *, crs=None, assume_crs=None, cell=1.0, tile=500.0, products=None,
+                     progress=None, quarantined=None):
+    """The job of the common case: scan ``inputs`` into ``OUT.catalog.sqlite`` beside ``out``; the
+    mosaic CRS defaults to the CRS holding most points.
+
+    ``progress(done, total)`` follows the scan; ``quarantined(path, reason)`` is called for each
+    file the scan set aside. Raises :class:`~pointmill.service.spec.SpecError` naming ``crs`` when
+    no file has a usable CRS and none is given.
+    """
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
+
+    from .spec import JobSpec, SpecError
+
+    out = Path(out).resolve()
+    db = out.with_name(out.name.removesuffix(".zarr") + ".catalog.sqlite")
+    with Catalog(db) as cat:
+        res = scan(cat, inputs, assume_crs=assume_crs, progress=progress)
+        if quarantined is not None:
+            for path, reason in res.quarantined:
+                quarantined(path, reason)
+        if crs is None:
+            crs = dominant_crs(cat)
+            if crs is None:
+                raise SpecError([("crs", "no input file has a usable CRS; give --crs and/or --assume-crs")])
+    data = {"catalog": str(db), "output": str(out), "crs": crs, "cell": cell, "tile": tile}
+    if products:
+        data["products"] = products
+    return JobSpec.parse(data, source="command line")
+
+
+def dominant_crs(cat) -> str | None:
+    """The CRS (as ``AUTH:CODE`` when it has one) of the usable files holding most points."""
+    from collections import Counter
+
+    from pyproj import CRS
+
+    counts = Counter()
+    for r in cat.files("ok"):
+        if r.effective_crs:
+            counts[r.effective_crs] += r.point_count
+    if not counts:
+        return None
+    wkt = counts.most_common(1)[0][0]
+    crs = CRS.from_user_input(wkt)
+    code = crs.to_epsg()
+    if code:
+        return f"EPSG:{code}"
+    auth = crs.to_authority()
+    return ":".join(auth) if auth else crs.to_wkt()
 
 
 def save_report(output, d: dict) -> None:

@@ -2,7 +2,7 @@
 
 :class:`Service` owns the store and one Dask client shared by its jobs. Job runner threads
 (``concurrent_jobs`` of them) claim queued jobs and run them with
-:func:`service.runner.run_job`, writing the ledger as chunks finish. On start, jobs left
+:func:`pointmill.service.jobs.run`, writing the ledger as chunks finish. On start, jobs left
 ``running`` by a previous process (it crashed or was killed) are resumed first: chunks the
 ledger holds as done are not recomputed. A clean shutdown halts running jobs without
 ending them, so they too resume on the next start.
@@ -31,10 +31,10 @@ def check_against_catalog(spec: JobSpec) -> None:
     Raises :class:`SpecError` naming ``catalog`` (missing, unreadable) or ``area`` (outside
     every usable file of the catalogue). The full planning happens when the job runs.
     """
-    from pyproj import Transformer
-
     from pointmill.catalog.db import Catalog
     from pointmill.catalog.errors import CatalogError
+
+    from .area import job_area
 
     try:
         cat = Catalog(spec.catalog, readonly=True)
@@ -43,24 +43,13 @@ def check_against_catalog(spec: JobSpec) -> None:
     except Exception as exc:  # noqa: BLE001 - not an SQLite file, permissions...
         raise SpecError([("catalog", f"cannot open catalogue {spec.catalog}: {exc}")]) from None
     try:
-        if spec.area is None:
+        area = job_area(spec)
+        if area is None:
             if not any(True for _ in cat.files("ok")):
                 raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
             return
-        if isinstance(spec.area, list):
-            bbox, crs = spec.area, spec.crs
-        else:
-            from shapely.geometry import shape
-
-            bbox = shape(spec.area).bounds
-            crs = spec.area.get("crs") if isinstance(spec.area.get("crs"), str) else spec.crs
-        try:
-            tr = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
-            lonlat = tr.transform_bounds(*bbox, densify_pts=21)
-        except Exception as exc:  # noqa: BLE001
-            raise SpecError([("area", f"cannot place the area {list(bbox)} ({crs}) on the globe: {exc}")]) from None
-        if not cat.query_lonlat(lonlat):
-            raise SpecError([("area", f"the area {list(map(float, bbox))} lies outside every usable file of the "
+        if not cat.query_lonlat(area.lonlat_bounds()):
+            raise SpecError([("area", f"the area {list(area.bbox)} lies outside every usable file of the "
                                       f"catalogue {spec.catalog}")])
     finally:
         cat.close()
@@ -220,8 +209,12 @@ class Service:
                     pass
 
     def run_one(self, job: JobRecord) -> JobState:
-        """Run (or resume) one claimed job to its end; returns the state it was left in."""
-        from .runner import run_job
+        """Run (or resume) one claimed job to its end; returns the state it was left in.
+
+        The job goes through :func:`pointmill.service.jobs.run`, the path every job takes, so its
+        report lands in the mosaic (``pointmill:report``, with the job id) as well as in the store.
+        """
+        from . import jobs
 
         cancel = threading.Event()
         with self._lock:
@@ -241,16 +234,15 @@ class Service:
                 return JobState.FAILED
             log.info("job %s: %d chunks (run %d)", job.id, prepared.total, job.runs)
             s = self.settings
-            report = run_job(spec, prepared=prepared, client=self.dask_client(), ledger=self.store.ledger(job.id),
-                             progress=self._progress_writer(job.id, cancel), cancel=cancel, stop=self._stop,
-                             max_in_flight=s.max_in_flight,
-                             policy=RetryPolicy(max_attempts=s.max_attempts, base_delay=s.retry_delay),
-                             chunk_fn=self.chunk_fn, progress_interval=1.0)
+            report = jobs.run(spec, prepared=prepared, job_id=job.id, client=self.dask_client(),
+                              ledger=self.store.ledger(job.id), progress=self._progress_writer(job.id, cancel),
+                              cancel=cancel, stop=self._stop, max_in_flight=s.max_in_flight,
+                              policy=RetryPolicy(max_attempts=s.max_attempts, base_delay=s.retry_delay),
+                              chunk_fn=self.chunk_fn, progress_interval=1.0)
             if report.state is JobState.RUNNING:  # halted by stop(): resumed on the next start
                 log.info("job %s halted; it resumes on the next start", job.id)
                 return JobState.RUNNING
-            d = report.to_dict()
-            d["job_id"] = job.id
+            d = jobs.report_dict(report, job.id)
             self.store.set_progress(job.id, self._progress_dict(report))
             self.store.set_state(job.id, report.state, error=report.error, report=d)
             log.info("job %s %s", job.id, report.state.value)

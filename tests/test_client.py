@@ -193,3 +193,28 @@ def test_store_shared_across_service_instances_refuses_same_output(tmp_path, das
 
     with pytest.raises(OutputBusyError):
         other.submit(spec(tmp_path, "1"))
+
+
+def test_served_job_stores_its_report_in_the_mosaic(tmp_path, dask_client):
+    """The service runs jobs through the one job path (pointmill.service.jobs.run): a served job's
+    mosaic carries the report the store holds, job id included."""
+    import zarr
+
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
+    from pointmill.testing.synthetic import write_scene
+
+    area = [500000.0, 5700000.0, 500040.0, 5700040.0]
+    write_scene(tmp_path / "laz", seed=5, bounds=tuple(area), density=4, tile=40)
+    with Catalog(tmp_path / "cat.sqlite") as cat:
+        scan(cat, [tmp_path / "laz"])
+    s = load_settings(None, store=str(tmp_path / "svc.sqlite"), poll_interval=0.05, retry_delay=0.05)
+    svc = Service(s, client=dask_client, checker=lambda spec: None)  # the real prepare_job and run_chunk
+    job = svc.submit({"catalog": str(tmp_path / "cat.sqlite"), "output": str(tmp_path / "served.zarr"),
+                      "crs": "EPSG:25832", "area": area, "tile": 20.0, "cell": 1.0, "buffer": 10.0})
+    claimed = svc.store.claim(job.id)
+    assert svc.run_one(claimed) is JobState.SUCCEEDED
+    stored = svc.store.get_job(job.id).report
+    attr = zarr.open_group(str(tmp_path / "served.zarr"), mode="r").attrs["pointmill:report"]
+    assert attr["job_id"] == job.id and attr["state"] == "succeeded" and attr["done"] == 4
+    assert attr["points"] == stored["points"] > 0 and attr["extras"]["layout"] == stored["extras"]["layout"]

@@ -198,6 +198,11 @@ def test_submit_and_finish_equals_pointmill_run(scene, server, cluster):
     assert {"read", "ground", "dtm", "write"} <= set(rep["timings"])
     assert sum(rep["workers"].values()) == 36
     assert set(rep["workers"]) == set(cluster[1].scheduler_info()["workers"])  # both workers of the cluster
+    # a served job takes the one job path: the mosaic carries the same report, with the job's id
+    import zarr
+
+    stored = zarr.open_group(str(root / "served.zarr"), mode="r").attrs["pointmill:report"]
+    assert stored["job_id"] == job.id and stored["done"] == 36 and stored["workers"] == rep["workers"]
 
 
 def test_auth_over_http(scene, server):
