@@ -23,6 +23,7 @@ from functools import lru_cache
 
 import numpy as np
 import pyproj
+import pyproj.enums
 from pyproj.transformer import TransformerGroup
 
 from .crs import crs_label, horizontal_part, vertical_part
@@ -55,6 +56,25 @@ class TransformPlan:
         if self.pipeline is None:
             raise CRSError("a no-op transform plan has no transformer")
         return _transformer(self.pipeline, self.grid_dir, threading.get_ident())
+
+    def source_bounds(self, bounds, densify: int = 21, pad: float = 1e-3) -> tuple[float, float, float, float]:
+        """The box (xmin, ymin, xmax, ymax; target CRS) carried back into the source CRS by the inverse
+        of this very operation, edges densified, grown by ``pad`` of its size on each side.
+
+        What a reader selects points with before transforming them; the exact box test follows in
+        the target CRS, so the pad only makes sure no point near an edge is missed.
+        """
+        b = [float(v) for v in bounds]
+        xmin, ymin, xmax, ymax = (b[0], b[1], b[3], b[4]) if len(b) == 6 else b
+        if self.noop:
+            return xmin, ymin, xmax, ymax
+        out = self.transformer().transform_bounds(xmin, ymin, xmax, ymax, densify_pts=densify,
+                                                  direction=pyproj.enums.TransformDirection.INVERSE)
+        if not all(math.isfinite(v) for v in out):
+            raise CRSError(f"bounds {(xmin, ymin, xmax, ymax)} cannot be carried back with {self.description!r}")
+        x0, y0, x1, y1 = (float(v) for v in out)
+        px, py = pad * (x1 - x0), pad * (y1 - y0)
+        return x0 - px, y0 - py, x1 + px, y1 + py
 
     def summary(self) -> dict:
         """What the job report records for this source CRS."""
@@ -274,8 +294,8 @@ def plan_transform(src_wkt: str, dst_wkt: str, *, grid_dir=None, cell: float | N
                    helmert: dict | None = None, bounds=None) -> TransformPlan:
     """Choose the operation from ``src_wkt`` to ``dst_wkt``; see :func:`_plan_transform`.
 
-    Results are memoised per process (planning asks PROJ for every candidate operation, which
-    takes milliseconds; workers call this for every file of every chunk).
+    Called once per source CRS when a job is prepared (``service.job.prepare_job``); workers never
+    call it, they apply the plan they are given. Results are memoised per process.
     """
     key_h = None if helmert is None else tuple(sorted((str(k), str(v)) for k, v in dict(helmert).items()))
     key_b = None if bounds is None else tuple(float(v) for v in bounds)

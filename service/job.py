@@ -203,7 +203,7 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         dtm_thin=spec.dtm.thin,
         morphology_params=spec.morphology_params() if "morphology" in spec.products else None,
         grid_dir=spec.grid_dir,
-        helmert=tuple((src, h) for src in transforms if (h := spec.helmert_for(src)) is not None),
+        transforms=tuple(transforms.items()),
     )
     if create_output:
         extra_arrays, extra_coords, extra_attrs = [], {}, {}
@@ -220,7 +220,8 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
                    "bounds": list(layout.bounds)},
         "buffer": buffer,
         "transforms": {src[:80]: {"description": tp.description, "accuracy_m": tp.accuracy, "noop": tp.noop,
-                                  "vertical": tp.vertical} for src, tp in transforms.items()},
+                                  "vertical": tp.vertical, "pipeline": tp.pipeline}
+                       for src, tp in transforms.items()},
         "warnings": warnings,
         "quarantined_files": quarantined,
     }

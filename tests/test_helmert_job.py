@@ -37,8 +37,8 @@ def test_helmert_from_job_spec_moves_points_as_proj_does(tmp_path):
     (desc,) = [t["description"] for t in user.report_extras["transforms"].values()]
     assert "elmert" in desc
     task = next(iter(user.tasks()))
-    a, _ = read_chunk(task, plain.context.crs_wkt, cache=None)
-    b, _ = read_chunk(task, user.context.crs_wkt, cache=None, helmert=dict(user.context.helmert))
+    a, _ = read_chunk(task, plain.context.crs_wkt, cache=None, transforms=plain.context.transforms)
+    b, _ = read_chunk(task, user.context.crs_wkt, cache=None, transforms=user.context.transforms)
     # the same pipeline written by hand: UTM 33 -> geocentric -> Helmert -> UTM 32 (GRS80 throughout)
     hand = Transformer.from_pipeline(
         "+proj=pipeline +step +inv +proj=utm +zone=33 +ellps=GRS80 +step +proj=cart +ellps=GRS80 "

@@ -46,7 +46,10 @@ class JobContext:
     dtm_thin: float = 0.0
     morphology_params: Any = None
     grid_dir: str | None = None
-    helmert: tuple = ()  # ((source CRS WKT, Helmert parameters), ...)
+    # ((source CRS WKT, catalog.transform.TransformPlan), ...): the operation chosen for each source CRS
+    # when the job was prepared (PROJ's choice as a pipeline string, or the user's Helmert); workers
+    # apply exactly these and never plan one of their own
+    transforms: tuple = ()
 
     @property
     def window(self) -> raster.RasterWindow:
@@ -165,8 +168,7 @@ _writers: dict[str, MosaicWriter] = {}
 def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
     """Read, process and write one chunk. Raises on failure (the runner retries)."""
     t0 = time.perf_counter()
-    chunk, stats = read_chunk(task, ctx.crs_wkt, grid_dir=ctx.grid_dir, cell=ctx.layout.grid.cell,
-                              helmert=dict(ctx.helmert))
+    chunk, stats = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms)
     t_read = time.perf_counter() - t0
     n_tile = int(chunk.in_tile().sum()) if len(chunk) else 0
     if len(chunk):

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import laspy
 import numpy as np
 
-from pointmill.catalog.errors import UnreadableFileError
+from pointmill.catalog.errors import CRSError, UnreadableFileError
 from pointmill.catalog.plan import ChunkTask, FileRef
 
 from .chunk import CLASS_HIGH_NOISE, CLASS_NOISE, PointChunk
@@ -180,40 +180,29 @@ def _decode_selected(path: str, native_box, whole: bool) -> tuple[_Decoded, int]
                       ("x", "y", "z", "classification", "return_number", "number_of_returns"))), n_read
 
 
-def _native_box(ref: FileRef, box, mosaic_crs: str):
-    """The buffered box carried into the file's CRS (densified), or ``box`` when the CRS is the same."""
-    from pointmill.catalog.transform import transform_bounds
-
-    if _same_crs(ref.crs_wkt, mosaic_crs):
-        return box
-    return transform_bounds(mosaic_crs, ref.crs_wkt, box, densify=21)
-
-
-_SAME: dict[tuple[str, str], bool] = {}
-
-
-def _same_crs(a: str, b: str) -> bool:
-    key = (a, b)
-    if key not in _SAME:
-        from pyproj import CRS
-
-        _SAME[key] = CRS.from_user_input(a) == CRS.from_user_input(b)
-    return _SAME[key]
-
-
-def read_file_points(ref: FileRef, box, mosaic_crs: str, *, cache: FileCache | None = CACHE,
-                     cache_whole: bool = True, grid_dir: str | None = None, cell: float | None = None,
-                     helmert: dict | None = None):
+def read_file_points(ref: FileRef, box, mosaic_crs: str, plan=None, *, cache: FileCache | None = CACHE,
+                     cache_whole: bool = True):
     """Points of one file inside the buffered ``box`` (mosaic CRS), in the mosaic CRS (absolute).
 
-    Returns (decoded points, number of points read from the file, transform plan or None).
+    ``plan`` is the :class:`~pointmill.catalog.transform.TransformPlan` chosen for the file's CRS
+    when the job was prepared (None or a no-op plan: the file is in the mosaic CRS). The points
+    are selected with the inverse of that very operation and transformed with it; nothing is
+    planned here. Returns (decoded points, number of points read from the file).
     """
-    from pointmill.catalog.transform import apply_transform, plan_transform
+    from pointmill.catalog.transform import apply_transform
 
-    nb = _native_box(ref, box, mosaic_crs)
+    if plan is not None and plan.noop:
+        plan = None
+    if plan is None and not _same_crs(ref.crs_wkt, mosaic_crs):
+        raise CRSError(f"{ref.path}: no transformation was planned from its CRS to the mosaic CRS "
+                       f"(the job's context lists one per source CRS)")
+    try:
+        nb = box if plan is None else plan.source_bounds(box)
+    except CRSError as exc:
+        raise CRSError(f"{ref.path}: {exc}") from None
     fb = ref.bounds
     if fb[3] < nb[0] or fb[0] > nb[2] or fb[4] < nb[1] or fb[1] > nb[3]:
-        return None, 0, None
+        return None, 0
     key = (ref.path, ref.fingerprint)
     n_read = 0
     dec = cache.get(key) if cache is not None else None
@@ -236,12 +225,25 @@ def read_file_points(ref: FileRef, box, mosaic_crs: str, *, cache: FileCache | N
             if whole:
                 cache.put(key, dec)
     dec = dec.select(_box_mask(dec.x, dec.y, nb))
-    plan = None
-    if not _same_crs(ref.crs_wkt, mosaic_crs):
-        plan = plan_transform(ref.crs_wkt, mosaic_crs, grid_dir=grid_dir, cell=cell, helmert=helmert)
-        dec.x, dec.y, dec.z = apply_transform(plan, dec.x, dec.y, dec.z)
+    if plan is not None:
+        try:
+            dec.x, dec.y, dec.z = apply_transform(plan, dec.x, dec.y, dec.z)
+        except CRSError as exc:
+            raise CRSError(f"{ref.path}: {exc}") from None
         dec = dec.select(_box_mask(dec.x, dec.y, box))
-    return dec, n_read, plan
+    return dec, n_read
+
+
+_SAME: dict[tuple[str, str], bool] = {}
+
+
+def _same_crs(a: str, b: str) -> bool:
+    key = (a, b)
+    if key not in _SAME:
+        from pyproj import CRS
+
+        _SAME[key] = CRS.from_user_input(a).equals(CRS.from_user_input(b), ignore_axis_order=True)
+    return _SAME[key]
 
 
 def _read_copc(read_copc_box, ref: FileRef, native_box):
@@ -259,22 +261,25 @@ def _read_copc(read_copc_box, ref: FileRef, native_box):
     return dec, int(res.get("points_read", len(x)))
 
 
-def read_chunk(task: ChunkTask, mosaic_crs: str, *, cache: FileCache | None = CACHE, grid_dir: str | None = None,
-               cell: float | None = None, helmert: dict[str, dict] | None = None) -> tuple[PointChunk, dict]:
+def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: FileCache | None = CACHE
+               ) -> tuple[PointChunk, dict]:
     """Every point of ``task``'s buffered box from all its files, as a local-coordinate :class:`PointChunk`.
 
-    Raises :class:`UnreadableFileError` naming the file when one cannot be decoded.
-    Returns the chunk and read statistics (points read, per-file transform descriptions).
+    ``transforms`` maps each source CRS (a file's ``crs_wkt``) to the plan chosen for it when
+    the job was prepared. Raises :class:`UnreadableFileError` naming the file when one cannot be
+    decoded, :class:`CRSError` naming it when its points cannot be transformed. Returns the chunk
+    and read statistics (points read, per-file operation applied).
     """
     ox, oy = task.tile_bounds[0], task.tile_bounds[1]
+    plans = dict(transforms or {})
     parts = []
     stats = {"points_read": 0, "transforms": {}}
     for ref in task.files:
-        dec, n_read, plan = read_file_points(ref, task.bounds, mosaic_crs, cache=cache, grid_dir=grid_dir,
-                                             cell=cell, helmert=(helmert or {}).get(ref.crs_wkt))
+        plan = plans.get(ref.crs_wkt)
+        dec, n_read = read_file_points(ref, task.bounds, mosaic_crs, plan, cache=cache)
         stats["points_read"] += n_read
-        if plan is not None:
-            stats["transforms"][ref.path] = plan.description
+        if plan is not None and not plan.noop:
+            stats["transforms"][ref.path] = plan.pipeline
         if dec is None or not len(dec.x):
             continue
         parts.append(dec)
