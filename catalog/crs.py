@@ -19,7 +19,7 @@ from functools import lru_cache
 import pyproj
 from pyproj.enums import PJType
 
-from .errors import CRSError
+from pointmill.errors import CRSError
 
 __all__ = ["FileCRS", "crs_from_header", "check_plausible", "file_crs_from_user", "parse_user_crs",
            "horizontal_part", "vertical_part"]

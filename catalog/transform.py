@@ -27,7 +27,7 @@ import pyproj.enums
 from pyproj.transformer import TransformerGroup
 
 from .crs import crs_label, horizontal_part, vertical_part
-from .errors import CRSError, OptionError
+from pointmill.errors import CRSError, OptionError
 
 __all__ = ["TransformPlan", "plan_transform", "apply_transform", "transform_bounds", "helmert_pipeline",
            "add_grid_dir", "HELMERT_KEYS"]

@@ -7,7 +7,7 @@ import importlib
 import logging
 import sys
 
-from pointmill.catalog.errors import PointmillError
+from pointmill.errors import PointmillError
 
 # Modules that add sub-commands; each defines register(subparsers).
 COMMAND_MODULES = [

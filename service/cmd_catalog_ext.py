@@ -32,7 +32,7 @@ def register(csub):
 def cmd_assign(args) -> int:
     from pointmill.catalog.assign import assign_crs
     from pointmill.catalog.db import Catalog
-    from pointmill.catalog.errors import OptionError
+    from pointmill.errors import OptionError
 
     if args.clear == (args.crs is not None):
         raise OptionError("crs", "give a CRS, or --clear to remove the assignment (not both)")

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 from typing import Iterator
 
 from pointmill.catalog.db import Catalog
-from pointmill.catalog.errors import CatalogError
+from pointmill.errors import CatalogError
 from pointmill.catalog.grid import MosaicLayout, TileGrid
 from pointmill.catalog.plan import ChunkTask, Plan, catalog_extent, plan_chunks
 

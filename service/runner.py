@@ -24,9 +24,9 @@ from collections import Counter, deque
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Iterator
 
-from pointmill.catalog.errors import PointmillError
+from pointmill.errors import PointmillError
 
-from .errors import ClusterError
+from pointmill.errors import ClusterError
 from .machine import (Abort, Cancel, CancelChunks, ChunkDone, ChunkFailed, ChunkState, FinishJob, Halt,
                       JobMachine, JobState, MarkChunk, RequestTasks, Resize, Retry, RetryPolicy, Shutdown,
                       Start, Submit, TasksFed, Tick)

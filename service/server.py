@@ -16,7 +16,7 @@ import threading
 import time
 from typing import Callable
 
-from .errors import ServiceError
+from pointmill.errors import ServiceError
 from .machine import JobState, RetryPolicy
 from .schedules import Scheduler, ScheduleSpec
 from .spec import JobSpec, SpecError
@@ -32,7 +32,7 @@ def check_against_catalog(spec: JobSpec) -> None:
     every usable file of the catalogue). The full planning happens when the job runs.
     """
     from pointmill.catalog.db import Catalog
-    from pointmill.catalog.errors import CatalogError
+    from pointmill.errors import CatalogError
 
     from .area import job_area
 

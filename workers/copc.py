@@ -16,7 +16,7 @@ import laspy
 import numpy as np
 from laspy.copc import Bounds, CopcReader
 
-from pointmill.catalog.errors import UnreadableFileError
+from pointmill.errors import UnreadableFileError
 
 __all__ = ["read_copc_box", "copc_node_count", "CountingFile"]
 

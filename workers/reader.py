@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import laspy
 import numpy as np
 
-from pointmill.catalog.errors import CRSError, UnreadableFileError
+from pointmill.errors import CRSError, UnreadableFileError
 from pointmill.catalog.plan import ChunkTask, FileRef
 
 from .chunk import CLASS_HIGH_NOISE, CLASS_NOISE, PointChunk
