@@ -177,11 +177,13 @@ class Job:
 
 
 class ProgressBar:
+    """A job's progress bar, drawn by the one progress display (:class:`service.progress.ProgressDisplay`)."""
+
     def __init__(self, stream, width: int = 30):
-        self.stream = stream
+        from .progress import ProgressDisplay
+
         self.width = width
-        self._tty = hasattr(stream, "isatty") and stream.isatty()
-        self._last = ""
+        self.display = ProgressDisplay(stream, interval=0.0, width=110)
 
     def render(self, st: JobStatus) -> str:
         p = st.progress
@@ -196,18 +198,10 @@ class ProgressBar:
                 f"{(p.get('points_per_s') or 0) / 1e6:.2f} Mpts/s left {eta_s} {st.state}")
 
     def update(self, st: JobStatus):
-        line = self.render(st)
-        if self._tty:
-            self.stream.write("\r" + line.ljust(110))
-        elif line != self._last:
-            self.stream.write(line + "\n")
-        self._last = line
-        self.stream.flush()
+        self.display.show(self.render(st), final=st.done)
 
     def close(self):
-        if self._tty:
-            self.stream.write("\n")
-            self.stream.flush()
+        self.display.close()
 
 
 class Client:

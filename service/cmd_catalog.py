@@ -2,8 +2,6 @@
 from __future__ import annotations
 
 import json
-import sys
-import time
 
 
 def register(sub):
@@ -35,29 +33,15 @@ def register(sub):
     cmd_catalog_ext.register(csub)
 
 
-def _progress_printer(stream=None, every=2.0):
-    state = {"t": 0.0, "t0": time.time()}
-
-    def cb(done, total):
-        out = stream or sys.stderr
-        now = time.time()
-        if now - state["t"] >= every or done == total:
-            state["t"] = now
-            rate = done / max(now - state["t0"], 1e-9)
-            print(f"\rscanned {done}/{total} files ({rate:.0f} files/s)", end="", file=out, flush=True)
-            if done == total:
-                print(file=out)
-
-    return cb
-
-
 def cmd_scan(args) -> int:
     from pointmill.catalog.db import Catalog
     from pointmill.catalog.scan import scan
 
+    from .progress import ProgressDisplay
+
     with Catalog(args.db) as cat:
         res = scan(cat, args.paths, assume_crs=args.assume_crs, threads=args.threads,
-                   detect_removed=not args.keep_removed, progress=_progress_printer())
+                   detect_removed=not args.keep_removed, progress=ProgressDisplay(interval=2.0).counter())
         c = res.counts()
         print(f"scan {res.scan_id}: {c['added']} added, {c['changed']} changed, {c['removed']} removed, "
               f"{c['unchanged']} unchanged, {c['quarantined']} quarantined -> {args.db}")

@@ -41,13 +41,13 @@ def register(sub):
 
 def spec_from_inputs(inputs, out, **options):
     """:func:`pointmill.service.jobs.spec_from_inputs`, with the scan's progress and quarantines printed."""
-    from .cmd_catalog import _progress_printer
     from .jobs import spec_from_inputs as build
+    from .progress import ProgressDisplay
 
     def quarantined(path, reason):
         print(f"quarantined {path}: {reason}", file=sys.stderr)
 
-    return build(inputs, out, progress=_progress_printer(), quarantined=quarantined, **options)
+    return build(inputs, out, progress=ProgressDisplay(interval=2.0).counter(), quarantined=quarantined, **options)
 
 
 def load_spec(args):
@@ -67,7 +67,7 @@ def load_spec(args):
 def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=None):
     from .job import prepare_job
     from .jobs import run
-    from .runner import ConsoleProgress
+    from .progress import ProgressDisplay
 
     prepared = prepare_job(spec)
     print(f"job: {prepared.total} chunks of {spec.tile:g} m (buffer {prepared.context.buffer:g} m), "
@@ -76,7 +76,7 @@ def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=No
     for w in prepared.report_extras.get("warnings", []):
         print(f"warning: {w}", file=sys.stderr)
     return run(spec, prepared=prepared, scheduler=scheduler, n_workers=n_workers,
-               progress=None if quiet else ConsoleProgress(interval=2.0), report_path=report_path)
+               progress=None if quiet else ProgressDisplay(interval=2.0), report_path=report_path)
 
 
 def print_report(report, out=sys.stdout):

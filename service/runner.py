@@ -1,203 +1,36 @@
-"""The job runner: a thin Dask shell around :class:`service.machine.JobMachine`.
+"""The job driver: a thin Dask shell around :class:`service.machine.JobMachine`.
 
-``run_job`` starts a LocalCluster (one single-threaded worker process per core) unless it
-is given a client or a scheduler address, then streams the job's chunks through it: at
-most ``max_in_flight`` futures exist at any time, tasks are pulled from the prepared job's
-iterator only as slots free up, and each completion is fed back to the machine as an
-event. A chunk is recorded ``done`` in the ledger only after its task has returned, and
-the task returns only after it has written its tile.
-
-Resuming: chunks that the ledger already holds as done (or empty) with the same input
-fingerprint are skipped without being submitted; their attempt counts stay as they were.
+:func:`run_job` streams a prepared job's chunks through a Dask client (at most a window of
+futures in flight, tasks pulled from the plan only as slots free up), feeds each completion
+back to the machine as an event, and records the ledger: a chunk is ``done`` only after its
+task returned, which is only after its tile was written. Chunks the ledger already holds as
+complete with the same input fingerprint are skipped (resume). Jobs normally start from
+:func:`pointmill.service.jobs.run`, which also stores the report.
 """
 from __future__ import annotations
 
 import contextlib
 import logging
-import os
-import sys
 import threading
 import time
-import traceback
 import uuid
 from collections import Counter, deque
-from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Iterator
 
-from pointmill.errors import PointmillError
-
-from pointmill.errors import ClusterError
+from .cluster import connect, default_window
 from .machine import (Abort, Cancel, CancelChunks, ChunkDone, ChunkFailed, ChunkState, FinishJob, Halt,
                       JobMachine, JobState, MarkChunk, RequestTasks, Resize, Retry, RetryPolicy, Shutdown,
                       Start, Submit, TasksFed, Tick)
+from .outcome import execute_chunk, result_fields
+from .progress import Progress
+from .report import MAX_REPORTED_FAILURES, MAX_REPORTED_WARNINGS, JobReport
 from .store import Ledger, MemoryLedger
 
 log = logging.getLogger(__name__)
 
-MAX_REPORTED_FAILURES = 1000
-MAX_REPORTED_WARNINGS = 1000
 _FEED_BATCH = 512  # tasks pulled (and looked up in the ledger) at a time
 
 
-# -- progress ---------------------------------------------------------------------------
-@dataclass
-class Progress:
-    """A snapshot of a running job, handed to the ``progress`` callable."""
-
-    state: str
-    total: int | None
-    done: int  # complete: computed now, empty, or already done before this run
-    failed: int
-    running: int
-    retrying: int
-    skipped: int
-    points: int
-    elapsed: float
-    points_per_s: float
-    chunks_per_s: float
-    eta_s: float | None
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    def line(self) -> str:
-        total = "?" if self.total is None else str(self.total)
-        pct = f" {100.0 * (self.done + self.failed) / self.total:5.1f}%" if self.total else ""
-        eta = "--:--" if self.eta_s is None else _hms(self.eta_s)
-        fail = f", {self.failed} failed" if self.failed else ""
-        retry = f", {self.retrying} retrying" if self.retrying else ""
-        return (f"chunks {self.done}/{total}{pct}{fail}{retry} | {self.points_per_s / 1e6:6.2f} Mpts/s"
-                f" | elapsed {_hms(self.elapsed)} | left {eta}")
-
-
-def _hms(s: float) -> str:
-    s = int(round(max(0.0, s)))
-    h, rem = divmod(s, 3600)
-    m, sec = divmod(rem, 60)
-    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m:02d}:{sec:02d}"
-
-
-class ConsoleProgress:
-    """Prints progress lines: rewritten in place on a terminal, one line every
-    ``interval`` seconds otherwise (logs, CI)."""
-
-    def __init__(self, stream=None, interval: float = 5.0):
-        self.stream = stream or sys.stderr
-        self.interval = interval
-        self._last = -1e9
-        self._tty = hasattr(self.stream, "isatty") and self.stream.isatty()
-
-    def __call__(self, p: Progress) -> None:
-        final = JobState(p.state).terminal
-        now = time.monotonic()
-        if self._tty:
-            self.stream.write("\r" + p.line().ljust(100) + ("\n" if final else ""))
-            self.stream.flush()
-        elif final or now - self._last >= self.interval:
-            self._last = now
-            self.stream.write(p.line() + "\n")
-            self.stream.flush()
-
-
-# -- report -----------------------------------------------------------------------------
-@dataclass
-class JobReport:
-    state: JobState
-    error: str | None
-    total: int
-    done: int  # computed in this run and not empty
-    empty: int
-    skipped: int  # already done before this run (resume)
-    failed: int
-    points: int
-    elapsed: float
-    points_per_s: float
-    retries: int
-    failures: list[dict] = field(default_factory=list)  # key, error, type, attempts, worker, file
-    skipped_files: list[dict] = field(default_factory=list)  # chunk, path, reason
-    warnings: list[dict] = field(default_factory=list)  # chunk, message
-    timings: dict[str, float] = field(default_factory=dict)  # summed over chunks, per stage
-    workers: dict[str, int] = field(default_factory=dict)  # chunks computed per worker
-    extras: dict[str, Any] = field(default_factory=dict)  # from the prepared job
-
-    @property
-    def complete(self) -> int:
-        return self.done + self.empty + self.skipped
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["state"] = self.state.value
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "JobReport":
-        d = dict(d)
-        d["state"] = JobState(d["state"])
-        return cls(**d)
-
-
-# -- what runs on the worker ---------------------------------------------------------------
-NON_RETRYABLE = (PointmillError, ValueError, TypeError, KeyError, IndexError, AttributeError,
-                 ZeroDivisionError, NotImplementedError, AssertionError)
-
-
-def is_retryable(exc: BaseException) -> bool:
-    """Transient failures (I/O, memory, lost workers, timeouts) are retried; deterministic
-    ones (a corrupt file, a bad option, a bug) are not. An exception may decide for itself
-    with a ``retryable`` attribute."""
-    flag = getattr(exc, "retryable", None)
-    if isinstance(flag, bool):
-        return flag
-    return not isinstance(exc, NON_RETRYABLE)
-
-
-def _worker_address() -> str | None:
-    try:
-        from distributed import get_worker
-
-        return get_worker().address
-    except Exception:  # not on a worker (tests calling directly)
-        return None
-
-
-def execute_chunk(chunk_fn: Callable, task, context) -> dict:
-    """Run one chunk on a worker and report the outcome as plain data.
-
-    Exceptions are caught here, on the worker, and turned into strings: exception types
-    with custom constructors do not always survive pickling back to the client, and the
-    retry decision needs the exception object itself.
-    """
-    t0 = time.perf_counter()
-    worker = _worker_address()
-    try:
-        result = chunk_fn(task, context)
-    except Exception as exc:  # noqa: BLE001 - every failure becomes a ledger entry
-        return {
-            "ok": False, "worker": worker, "seconds": time.perf_counter() - t0,
-            "error": f"{type(exc).__name__}: {exc}", "error_type": type(exc).__name__,
-            "retryable": is_retryable(exc), "path": getattr(exc, "path", None),
-            "traceback": traceback.format_exc(limit=20),
-        }
-    return {"ok": True, "worker": worker, "seconds": time.perf_counter() - t0, "result": result}
-
-
-def _result_fields(result) -> dict:
-    def get(name, default):
-        if isinstance(result, dict):
-            return result.get(name, default)
-        return getattr(result, name, default)
-
-    return {
-        "points": int(get("points", 0) or 0),
-        "seconds": get("seconds", None),
-        "status": get("status", "done"),
-        "timings": dict(get("timings", {}) or {}),
-        "warnings": list(get("warnings", []) or []),
-        "skipped_files": list(get("skipped_files", []) or []),
-    }
-
-
-# -- the driver ---------------------------------------------------------------------------
 def _identity(x):
     return x
 
@@ -205,26 +38,6 @@ def _identity(x):
 def _input_paths(task, limit: int = 20) -> list[str]:
     files = getattr(task, "files", None) or ()
     return [str(getattr(f, "path", f)) for f in list(files)[:limit]]
-
-
-def default_window(client) -> int:
-    try:
-        threads = sum(client.nthreads().values())
-    except Exception:  # noqa: BLE001
-        threads = 0
-    return max(2, 2 * threads)
-
-
-def make_local_cluster(n_workers: int | None = None, **kwargs):
-    """One single-threaded worker process per core (the pipeline is numpy-bound)."""
-    from distributed import LocalCluster
-
-    opts = dict(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                dashboard_address=None,
-                # no dashboard, and the scheduler's small HTTP server on a free port, not 8787
-                scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"})
-    opts.update(kwargs)
-    return LocalCluster(**opts)
 
 
 class _Driver:
@@ -325,7 +138,7 @@ class _Driver:
                        "error_type": "CancelledError", "retryable": True, "path": None}
         self.outcomes[key] = outcome
         if outcome["ok"]:
-            f = _result_fields(outcome["result"])
+            f = result_fields(outcome["result"])
             outcome["fields"] = f
             self.apply(self.m.handle(ChunkDone(key, now, f["points"], empty=f["status"] == "empty")))
         else:
@@ -476,20 +289,9 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
 
     from .lock import output_lock
 
-    own_cluster = own_client = None
     with output_lock(getattr(spec, "output", None)), contextlib.ExitStack() as cleanup:
         if client is None:
-            from distributed import Client
-
-            try:
-                if scheduler is None:
-                    own_cluster = cleanup.enter_context(make_local_cluster(n_workers))
-                    own_client = cleanup.enter_context(Client(own_cluster))
-                else:
-                    own_client = cleanup.enter_context(Client(scheduler, timeout="30s"))
-            except OSError as exc:
-                raise ClusterError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: {exc}") from exc
-            client = own_client
+            client = connect(cleanup, scheduler, n_workers)
         window = max_in_flight or default_window(client)
         total = getattr(prepared, "total", None)
         machine = JobMachine(window=window, policy=policy, total=total)

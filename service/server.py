@@ -126,7 +126,7 @@ class Service:
             if self._client is None:
                 from distributed import Client
 
-                from .runner import make_local_cluster
+                from .cluster import make_local_cluster
 
                 if self.settings.scheduler:
                     self._client = Client(self.settings.scheduler, timeout="30s")

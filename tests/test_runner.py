@@ -16,7 +16,10 @@ import pytest
 from pointmill.catalog.errors import UnreadableFileError
 from pointmill.service import runner as runner_mod
 from pointmill.service.machine import ChunkState, JobState, RetryPolicy
-from pointmill.service.runner import ConsoleProgress, Progress, execute_chunk, is_retryable, run_job
+from pointmill.service.outcome import execute_chunk
+from pointmill.service.progress import Progress, ProgressDisplay
+from pointmill.service.retry import is_retryable
+from pointmill.service.runner import run_job
 from pointmill.service.store import MemoryLedger
 
 
@@ -271,7 +274,7 @@ def test_task_stream_error_fails_the_job(client, tmp_path):
 
 def test_console_progress_prints_done_total_rate_and_eta():
     buf = io.StringIO()
-    cp = ConsoleProgress(buf, interval=0.0)
+    cp = ProgressDisplay(buf, interval=0.0)
     cp(Progress("running", 40, 10, 1, 2, 0, 0, 5_000_000, 10.0, 500_000.0, 1.1, 26.4))
     cp(Progress("succeeded", 40, 39, 1, 0, 0, 0, 20_000_000, 40.0, 500_000.0, 1.0, 0.0))
     lines = buf.getvalue().splitlines()
@@ -308,7 +311,7 @@ def test_a_chunk_that_kills_its_workers_does_not_sink_the_job(tmp_path):
     held is recomputed, the chunk succeeds on a restarted worker, the others are unaffected."""
     from distributed import Client
 
-    from pointmill.service.runner import make_local_cluster
+    from pointmill.service.cluster import make_local_cluster
 
     tasks = tasks_for(6)
     tasks[2] = FakeTask(tasks[2].key, "fpk", 2.0, crash=2)

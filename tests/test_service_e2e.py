@@ -134,7 +134,7 @@ def cluster():
     """A LocalCluster of 2 worker processes shared by the module (its workers warm up once)."""
     from distributed import Client as DaskClient
 
-    from pointmill.service.runner import make_local_cluster
+    from pointmill.service.cluster import make_local_cluster
 
     c = make_local_cluster(2)
     dc = DaskClient(c)

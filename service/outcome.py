@@ -1,0 +1,55 @@
+"""A chunk's outcome as plain data: made on the worker by :func:`execute_chunk`, read by the driver."""
+from __future__ import annotations
+
+import time
+import traceback
+from typing import Callable
+
+from .retry import is_retryable
+
+
+def worker_address() -> str | None:
+    try:
+        from distributed import get_worker
+
+        return get_worker().address
+    except Exception:  # not on a worker (tests calling directly)
+        return None
+
+
+def execute_chunk(chunk_fn: Callable, task, context) -> dict:
+    """Run one chunk on a worker and report the outcome as plain data.
+
+    Exceptions are caught here, on the worker, and turned into strings: exception types
+    with custom constructors do not always survive pickling back to the client, and the
+    retry decision needs the exception object itself.
+    """
+    t0 = time.perf_counter()
+    worker = worker_address()
+    try:
+        result = chunk_fn(task, context)
+    except Exception as exc:  # noqa: BLE001 - every failure becomes a ledger entry
+        return {
+            "ok": False, "worker": worker, "seconds": time.perf_counter() - t0,
+            "error": f"{type(exc).__name__}: {exc}", "error_type": type(exc).__name__,
+            "retryable": is_retryable(exc), "path": getattr(exc, "path", None),
+            "traceback": traceback.format_exc(limit=20),
+        }
+    return {"ok": True, "worker": worker, "seconds": time.perf_counter() - t0, "result": result}
+
+
+def result_fields(result) -> dict:
+    """The fields the driver records from a chunk function's result (an object or a dict)."""
+    def get(name, default):
+        if isinstance(result, dict):
+            return result.get(name, default)
+        return getattr(result, name, default)
+
+    return {
+        "points": int(get("points", 0) or 0),
+        "seconds": get("seconds", None),
+        "status": get("status", "done"),
+        "timings": dict(get("timings", {}) or {}),
+        "warnings": list(get("warnings", []) or []),
+        "skipped_files": list(get("skipped_files", []) or []),
+    }
