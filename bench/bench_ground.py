@@ -45,12 +45,12 @@ PUBLISHED = {"samp12": (2.97, 3.15), "samp31": (1.61, 3.39), "samp52": (3.93, 4.
 def _load(path):
     import laspy
 
-    from pointmill.workers.ground.evaluate import _read_metric, _withheld
+    from pointmill.workers.lasfile import read_metric, withheld
 
     las = laspy.read(str(path))
-    x, y, z = _read_metric(las)
+    x, y, z = read_metric(las)
     cls = np.asarray(las.classification)
-    keep = ~(np.isin(cls, (7, 18)) | _withheld(las))
+    keep = ~(np.isin(cls, (7, 18)) | withheld(las))
     return dict(x=x[keep], y=y[keep], z=z[keep], cls=cls[keep], rn=np.asarray(las.return_number)[keep],
                 nr=np.asarray(las.number_of_returns)[keep])
 

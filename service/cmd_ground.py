@@ -3,7 +3,7 @@
 Both read each file whole, make its coordinates local to a floor-aligned origin (and
 metric, when the CRS is in feet), run the noise stage and the chosen ground filter, and
 either score the result against the file's class 2 or write the file again with the new
-classes. The logic lives in :mod:`workers.ground.evaluate`; this module only parses.
+classes. The logic lives in :mod:`workers.lasfile` and :mod:`workers.ground.evaluate`; this module only parses.
 """
 from __future__ import annotations
 
@@ -63,7 +63,8 @@ def _resolve(args):
 
 
 def cmd_evaluate_ground(args) -> int:
-    from pointmill.workers.ground.evaluate import evaluate_file, mean_row
+    from pointmill.workers.ground.evaluate import mean_row
+    from pointmill.workers.lasfile import evaluate_file
 
     params, noise = _resolve(args)
     rows = [evaluate_file(f, args.method, params, noise_params=noise) for f in args.files]
@@ -85,7 +86,7 @@ def cmd_evaluate_ground(args) -> int:
 
 
 def cmd_classify(args) -> int:
-    from pointmill.workers.ground.evaluate import classify_file
+    from pointmill.workers.lasfile import classify_file
 
     params, noise = _resolve(args)
     out = Path(args.out)

@@ -21,7 +21,7 @@ PDAL_SMRF = {"samp12": 3.15, "samp31": 3.39, "samp52": 4.45}
 
 def _run(path, method, preset=None):
     from pointmill.workers.ground import resolve
-    from pointmill.workers.ground.evaluate import evaluate_file
+    from pointmill.workers.lasfile import evaluate_file
     from pointmill.workers.noise import NoiseParams
 
     return evaluate_file(path, method, resolve(method, preset), noise_params=NoiseParams())
@@ -66,11 +66,11 @@ def test_forest_dtm_against_vendor_ground(name):
 
     from pointmill.workers import raster
     from pointmill.workers.ground import classify_ground, resolve
-    from pointmill.workers.ground.evaluate import _read_metric
+    from pointmill.workers.lasfile import read_metric
     from pointmill.workers.noise import classify_noise
 
     las = laspy.read(str(DATA / name))
-    x, y, z = _read_metric(las)
+    x, y, z = read_metric(las)
     cls = np.asarray(las.classification)
     keep = ~np.isin(cls, (7, 18))
     x, y, z, cls = x[keep], y[keep], z[keep], cls[keep]

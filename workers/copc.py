@@ -1,11 +1,7 @@
-"""Range reads of COPC files: only the octree nodes that meet a box are fetched and decoded.
+"""COPC files: only the octree nodes that meet a box are fetched and decoded (laspy's ``CopcReader``).
 
-A COPC file is a LAZ 1.4 file whose points are stored as an octree of independently
-compressed chunks, with a hierarchy that says where each node's bytes are. laspy's
-``CopcReader`` walks the hierarchy for a query box and fetches just those byte ranges;
-this module wraps it, counts the bytes actually read from the file (so benchmarks can
-report the read fraction), and returns plain arrays. The writer for tests and benchmarks
-is :func:`pointmill.testing.copc.write_copc`.
+:func:`read_copc_box` also counts the bytes read (benchmarks report the read fraction);
+:class:`CopcSource` is the reader's COPC source. Test files: :func:`pointmill.testing.copc.write_copc`.
 """
 from __future__ import annotations
 
@@ -18,7 +14,9 @@ from laspy.copc import Bounds, CopcReader
 
 from pointmill.errors import UnreadableFileError
 
-__all__ = ["read_copc_box", "copc_node_count", "CountingFile"]
+from .source import FilePoints, PointSource
+
+__all__ = ["read_copc_box", "copc_node_count", "CountingFile", "CopcSource"]
 
 _FIELDS = ("classification", "return_number", "number_of_returns")
 # layers to decompress (LAS 1.4 layered formats 6-10 can skip the others): x, y, returns, z, class, flags
@@ -141,3 +139,27 @@ def copc_node_count(path) -> tuple[int, int]:
         nodes = load_octree_for_query(reader.source, reader.copc_info, reader.root_page, query_bounds=None,
                                       level_range=None)
         return len(nodes), int(sum(n.point_count for n in nodes))
+
+
+class CopcSource(PointSource):
+    """COPC files (``is_copc`` in the catalogue), read node by node: only what meets the box."""
+
+    name = "copc"
+    cacheable = False  # each chunk reads its own nodes; keeping whole files would defeat that
+
+    @classmethod
+    def is_available(cls) -> bool:
+        return bool(laspy.LazBackend.detect_available())  # COPC points are LAZ-compressed
+
+    def accepts(self, ref) -> bool:
+        return bool(getattr(ref, "is_copc", False))
+
+    def read(self, path: str, box=None) -> tuple[FilePoints, int]:
+        if box is None:
+            with CopcReader.open(os.fspath(path)) as r:
+                h = r.header
+                box = (h.mins[0], h.mins[1], h.maxs[0], h.maxs[1])
+        res = read_copc_box(path, box)
+        a = res["points"]
+        return (FilePoints.kept(a["x"], a["y"], a["z"], a["classification"], a["return_number"],
+                                a["number_of_returns"], a.get("withheld")), int(res["points_read"]))
