@@ -1,11 +1,31 @@
-"""Shared fixtures: where the real sample data is, and small synthetic scenes with truth."""
+"""Shared fixtures (where the real sample data is) and the check that keeps tests sorted by cost.
+
+Markers (pyproject.toml): ``cluster`` starts a Dask cluster, a Dask client or a process;
+``realdata`` reads ../shared/data; ``slow`` takes over ~5 s for another reason. The fast lane
+is ``python -m pytest -m "not cluster and not realdata and not slow"``.
+
+The check: while a test (its fixtures included) runs, starting a LocalCluster, a
+``distributed.Client``, a subprocess or a multiprocessing process without the ``cluster``
+marker, or opening a file under ../shared/data without ``realdata``, raises
+:class:`CostMarkerError` on the spot and fails the test at teardown (even if the code under
+test swallowed the error). Unmarked tests slower than ~5 s are listed at the end of the run.
+"""
 from __future__ import annotations
 
+import os
+import sys
+import threading
 from pathlib import Path
 
 import pytest
 
 SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+SLOW_S = 5.0
+
+_ROOTS = tuple({str(SHARED_DATA), os.path.realpath(SHARED_DATA)})
+_state = {"item": None, "thread": None}
+_violations: dict[str, list[str]] = {}
+_durations: dict[str, float] = {}
 
 
 def shared(*parts) -> Path:
@@ -21,3 +41,121 @@ def shared_data() -> Path:
     if not SHARED_DATA.exists():
         pytest.skip(f"real sample data not available: {SHARED_DATA}")
     return SHARED_DATA
+
+
+class CostMarkerError(RuntimeError):
+    """A test did something costly that its markers do not declare."""
+
+
+def _violation(marker: str, what: str) -> None:
+    item = _state["item"]
+    if item is None or item.get_closest_marker(marker) is not None:
+        return
+    if marker == "cluster" and threading.get_ident() != _state["thread"]:
+        return  # a thread of a cluster that a marked test left behind, not this test
+    msg = f"{item.nodeid} {what} but is not marked @pytest.mark.{marker}"
+    _violations.setdefault(item.nodeid, []).append(msg)
+    raise CostMarkerError(msg)
+
+
+def _is_shared(path) -> bool:
+    try:
+        p = os.fsdecode(os.fspath(path))
+    except TypeError:  # a file descriptor
+        return False
+    if "shared" not in p:
+        return False
+    p = os.path.abspath(p)
+    return any(p == r or p.startswith(r + os.sep) for r in _ROOTS) or \
+        os.path.realpath(p).startswith(tuple(r + os.sep for r in _ROOTS))
+
+
+def _audit(event: str, args) -> None:
+    if _state["item"] is None:
+        return
+    if event == "open":
+        if args and _is_shared(args[0]):
+            _violation("realdata", f"opens {os.fsdecode(os.fspath(args[0]))} (../shared/data)")
+    elif event in ("subprocess.Popen", "os.system", "os.posix_spawn", "os.fork", "os.exec"):
+        _violation("cluster", f"starts a process ({event}: {str(args[:2])[:120]})")
+
+
+def _guard(cls, name: str, what: str) -> None:
+    original = getattr(cls, name)
+    if getattr(original, "_cost_guarded", False):
+        return
+
+    def guarded(*args, **kwargs):
+        _violation("cluster", what)
+        return original(*args, **kwargs)
+
+    guarded._cost_guarded = True
+    guarded.__wrapped__ = original
+    setattr(cls, name, guarded)
+
+
+def pytest_configure(config):
+    import multiprocessing.process
+
+    sys.addaudithook(_audit)
+    _guard(multiprocessing.process.BaseProcess, "start", "starts a multiprocessing process")
+    try:
+        import distributed.client
+        import distributed.deploy.spec
+    except ImportError:  # pragma: no cover - distributed is a dependency
+        return
+    _guard(distributed.deploy.spec.SpecCluster, "__init__", "starts a Dask cluster (LocalCluster)")
+    _guard(distributed.client.Client, "__init__", "starts a Dask client")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    _state["item"], _state["thread"] = item, threading.get_ident()
+    try:
+        yield
+    finally:
+        _state["item"] = None
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    outcome = yield
+    _durations[item.nodeid] = _durations.get(item.nodeid, 0.0) + call.duration
+    if call.when == "teardown":
+        problems = _violations.pop(item.nodeid, None)
+        rep = outcome.get_result()
+        if problems and rep.passed:
+            rep.outcome = "failed"
+            rep.longrepr = "cost markers:\n  " + "\n  ".join(dict.fromkeys(problems))
+
+
+@pytest.fixture
+def cost_guard():
+    """For tests of the check itself: the violations recorded for the running test, clearable."""
+
+    class Guard:
+        @staticmethod
+        def recorded(request_nodeid: str) -> list[str]:
+            return list(_violations.get(request_nodeid, []))
+
+        @staticmethod
+        def clear(request_nodeid: str) -> None:
+            _violations.pop(request_nodeid, None)
+
+    return Guard()
+
+
+def pytest_terminal_summary(terminalreporter):
+    items = {it.nodeid: it for it in getattr(terminalreporter, "_pointmill_items", [])}
+    slow = [(d, n) for n, d in _durations.items() if d > SLOW_S and n in items
+            and not any(items[n].get_closest_marker(m) for m in ("slow", "cluster", "realdata"))]
+    if slow:
+        terminalreporter.write_sep("-", f"unmarked tests over {SLOW_S:g} s (mark them @pytest.mark.slow)")
+        for d, n in sorted(slow, reverse=True):
+            terminalreporter.write_line(f"{d:6.1f} s  {n}")
+
+
+def pytest_collection_modifyitems(session, config, items):
+    reporter = config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is not None:
+        reporter._pointmill_items = list(items)

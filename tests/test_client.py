@@ -24,6 +24,8 @@ try:  # tests/ is a package
 except ModuleNotFoundError:  # tests/ on sys.path (rootdir-less runs)
     from test_runner import FakePrepared, fake_chunk, tasks_for
 
+pytestmark = pytest.mark.cluster  # every test runs on the module's in-process Dask cluster
+
 TOKEN = "pm_client_tests_token_0123456789abcdefghijklm"
 READER = "pm_client_tests_reader_0123456789abcdefghijk"
 

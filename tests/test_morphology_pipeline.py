@@ -34,6 +34,7 @@ def runs(tmp_path_factory):
     return scene, out
 
 
+@pytest.mark.slow
 def test_morphology_layers_seam_free_one_vs_nine_chunks(runs):
     _, out = runs
     a, b = out[300.0], out[100.0]
@@ -45,6 +46,7 @@ def test_morphology_layers_seam_free_one_vs_nine_chunks(runs):
     assert a["lambda_f"].shape == (8, 6, 6)
 
 
+@pytest.mark.slow
 def test_morphology_matches_the_scene(runs):
     scene, out = runs
     g = out[100.0]
@@ -77,6 +79,7 @@ def test_morphology_cell_must_divide_the_tile():
                        "products": ["dsm", "dtm", "morphology"], "morphology": {"cell": 100.0}})
 
 
+@pytest.mark.slow
 def test_exports_from_the_mosaic(runs, tmp_path):
     """COG + STAC item, footprints (GeoParquet) and UMEP tables from the morphology mosaic."""
     import json

@@ -49,6 +49,7 @@ def one_and_nine(city):
     return scene, g1, g9
 
 
+@pytest.mark.slow
 def test_seam_free_one_chunk_equals_nine(one_and_nine):
     _, g1, g9 = one_and_nine
     for name in ("dsm", "dtm", "chm"):

@@ -114,6 +114,7 @@ def run(prepared, client, spec=None, **kw):
     return run_job(spec, prepared=prepared, client=client, chunk_fn=fake_chunk, **kw)
 
 
+@pytest.mark.cluster
 def test_all_chunks_written_and_recorded(client, tmp_path):
     tasks = tasks_for(12)
     led = MemoryLedger()
@@ -136,6 +137,7 @@ def test_all_chunks_written_and_recorded(client, tmp_path):
     assert d["state"] == "succeeded" and type(rep).from_dict(d) == rep
 
 
+@pytest.mark.cluster
 def test_in_flight_is_bounded_on_the_workers(client, tmp_path):
     tasks = tasks_for(10, sleep=0.15)
     rep = run(FakePrepared(tasks, tmp_path), client, max_in_flight=2)  # the cluster has 4 threads
@@ -153,6 +155,7 @@ def test_in_flight_is_bounded_on_the_workers(client, tmp_path):
     assert peak == 2
 
 
+@pytest.mark.cluster
 def test_tasks_are_pulled_as_a_bounded_stream(client, tmp_path, monkeypatch):
     monkeypatch.setattr(runner_mod, "_FEED_BATCH", 8)
     prep = FakePrepared(tasks_for(120), tmp_path)
@@ -168,6 +171,7 @@ def test_tasks_are_pulled_as_a_bounded_stream(client, tmp_path, monkeypatch):
     assert len(gap) > 10
 
 
+@pytest.mark.cluster
 def test_retryable_failure_is_retried_with_backoff(client, tmp_path):
     tasks = tasks_for(4)
     tasks[1] = FakeTask(tasks[1].key, "fpx", 42.0, fail=2)
@@ -181,6 +185,7 @@ def test_retryable_failure_is_retried_with_backoff(client, tmp_path):
     assert np.all(np.load(tmp_path / f"{tasks[1].key}.npy") == 42.0)
 
 
+@pytest.mark.cluster
 def test_exhausted_retries_end_partial_with_the_error(client, tmp_path):
     tasks = tasks_for(5)
     tasks[2] = FakeTask(tasks[2].key, "fpy", 7.0, fail=99)
@@ -195,6 +200,7 @@ def test_exhausted_retries_end_partial_with_the_error(client, tmp_path):
     assert not (tmp_path / f"{tasks[2].key}.npy").exists()
 
 
+@pytest.mark.cluster
 def test_unreadable_file_fails_at_once_and_names_the_file(client, tmp_path):
     tasks = tasks_for(6)
     tasks[0] = FakeTask(tasks[0].key, "fpz", 0.0, fatal="/data/broken.laz")
@@ -207,12 +213,14 @@ def test_unreadable_file_fails_at_once_and_names_the_file(client, tmp_path):
         assert np.all(np.load(tmp_path / f"{t.key}.npy") == t.value)
 
 
+@pytest.mark.cluster
 def test_every_chunk_failing_is_failed(client, tmp_path):
     tasks = [FakeTask(f"k{i}", "f", 1.0, fatal="/x.laz") for i in range(3)]
     rep = run(FakePrepared(tasks, tmp_path), client)
     assert rep.state is JobState.FAILED and rep.failed == 3 and "all 3 chunks failed" in rep.error
 
 
+@pytest.mark.cluster
 def test_empty_chunks(client, tmp_path):
     tasks = tasks_for(3, empty=True)
     led = MemoryLedger()
@@ -221,6 +229,7 @@ def test_empty_chunks(client, tmp_path):
     assert led.counts() == {"empty": 3}
 
 
+@pytest.mark.cluster
 def test_stop_then_resume_does_not_recompute_done_chunks(client, tmp_path):
     tasks = tasks_for(16, sleep=0.05)
     led = MemoryLedger()
@@ -249,6 +258,7 @@ def test_stop_then_resume_does_not_recompute_done_chunks(client, tmp_path):
     assert all(r.state is ChunkState.DONE for r in recs.values())
 
 
+@pytest.mark.cluster
 def test_cancel_stops_within_a_second_and_keeps_done_chunks(client, tmp_path):
     tasks = tasks_for(40, sleep=0.3)
     led = MemoryLedger()
@@ -267,6 +277,7 @@ def test_cancel_stops_within_a_second_and_keeps_done_chunks(client, tmp_path):
         assert np.all(np.load(tmp_path / f"{r.key}.npy") == float(r.fingerprint[2:]))
 
 
+@pytest.mark.cluster
 def test_task_stream_error_fails_the_job(client, tmp_path):
     rep = run(FakePrepared(tasks_for(10), tmp_path, fail_after=3), client)
     assert rep.state is JobState.FAILED and "catalogue went away" in rep.error
@@ -325,6 +336,7 @@ def test_a_chunk_that_kills_its_workers_does_not_sink_the_job(tmp_path):
         assert np.all(np.load(tmp_path / f"{t.key}.npy") == t.value)
 
 
+@pytest.mark.cluster
 def test_two_runs_on_one_output_are_refused(client, tmp_path):
     from types import SimpleNamespace
 
@@ -339,6 +351,7 @@ def test_two_runs_on_one_output_are_refused(client, tmp_path):
     assert rep.state is JobState.SUCCEEDED
 
 
+@pytest.mark.cluster
 def test_output_lock_dies_with_its_process(tmp_path):
     import signal
     import subprocess

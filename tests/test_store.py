@@ -152,6 +152,7 @@ def test_sqlite_uses_wal_and_survives_reopen(tmp_path):
     s2.close()
 
 
+@pytest.mark.cluster
 def test_sqlite_commits_survive_sigkill(tmp_path):
     p = tmp_path / "svc.sqlite"
     code = textwrap.dedent(f"""

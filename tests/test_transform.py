@@ -64,6 +64,7 @@ def test_ballpark_vertical_is_refused_and_grid_named(tmp_path):
     assert "us_nga_egm08_25.tif" in msg and "ballpark" in msg and str(tmp_path) in msg
 
 
+@pytest.mark.cluster
 def test_egm96_refused_without_grid_in_clean_process():
     # a fresh process without /usr/share/proj: EGM96 is missing too, and must be named
     code = textwrap.dedent("""
