@@ -27,6 +27,18 @@ if TYPE_CHECKING:  # pragma: no cover
     from pointmill.service.spec import JobSpec
 
 
+def _configure_kernel_cache() -> None:
+    from ._numba import configure
+
+    try:
+        configure()
+    except Exception:  # noqa: BLE001 - never stop an import over where a cache goes
+        pass
+
+
+_configure_kernel_cache()
+
+
 def __getattr__(name: str):
     try:
         module, attr = _LAZY[name]

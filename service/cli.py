@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "pointmill.service.cmd_ground",
     "pointmill.service.cmd_service",
     "pointmill.service.cmd_export",
+    "pointmill.service.cmd_warmup",
 ]
 
 
