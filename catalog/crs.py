@@ -1,13 +1,7 @@
-"""The CRS of a LiDAR file, read from its header, and checks that the tag fits the coordinates.
+"""The CRS of a LiDAR file from its header (WKT and GeoTIFF VLRs), and whether it fits the coordinates.
 
-A LAS file can describe its CRS in an OGC WKT VLR (or EVLR), in GeoTIFF VLRs (GeoKeyDirectory,
-GeoDoubleParams, GeoAsciiParams), in both, or in neither. Real files get this wrong in many ways:
-an empty WKT, a GeoTIFF key that holds a datum code where a CRS code belongs, a WKT and a GeoTIFF
-record that disagree, or a tag that simply contradicts the coordinates (a geocentric tag on UTM
-metres). :func:`crs_from_header` turns all of that into one :class:`FileCRS`: the CRS as WKT2 when
-it is usable, otherwise ``problem`` says why not, in words a user can act on.
-
-Only header data is read; no points are decoded.
+:func:`crs_from_header` returns one :class:`FileCRS`: the CRS as WKT2 when usable, otherwise
+the reason why not, in words a user can act on. Header data only; see DESIGN.md.
 """
 from __future__ import annotations
 

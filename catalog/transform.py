@@ -1,16 +1,8 @@
-"""Planning and applying coordinate transformations, without silent approximations.
+"""Choosing and applying coordinate operations, without silent approximations.
 
-PROJ is happy to hand back an approximate operation when the accurate one needs a grid that is not
-installed: a "ballpark" vertical transformation leaves heights unchanged, and NAD83 -> WGS 84 falls
-back to a 4 m null transformation. :func:`plan_transform` chooses the operation once, at planning
-time, and records what was chosen (description, accuracy, whether heights change) in a picklable
-:class:`TransformPlan`; a vertical change of datum that PROJ can only do as a ballpark is refused
-with a :class:`CRSError` naming the missing grid and where to put it. Workers rebuild exactly the
-same operation from the plan's PROJ pipeline string.
-
-Height units: a CRS without a vertical component is taken to carry heights in its horizontal linear
-unit (LAS files in US survey feet store z in feet), and heights are rescaled when the two sides
-differ, so a mosaic in metres never receives heights in feet.
+:func:`plan_transform` chooses each source CRS's operation once, when a job is prepared, and
+refuses ballpark vertical shifts, naming the missing grid; workers apply the picklable
+:class:`TransformPlan` it returns. Heights follow the CRSs' units. See DESIGN.md.
 """
 from __future__ import annotations
 

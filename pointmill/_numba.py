@@ -1,11 +1,8 @@
-"""Where numba caches pointmill's kernels, when it would have nowhere to cache them.
+"""Where numba caches pointmill's kernels when it would have nowhere to cache them.
 
-numba caches a ``cache=True`` kernel next to its source (``__pycache__``) when that folder
-is writable, else in its own folder under the user's cache dir (``~/.cache/numba``), or in
-``NUMBA_CACHE_DIR`` when that is set. When neither is writable (a read-only install with a
-read-only home: containers, some clusters) importing a kernel module fails with "cannot
-cache function ...: no locator available". Only in that case :func:`configure` points
-``NUMBA_CACHE_DIR`` at a private folder of the temp dir.
+numba uses the package's ``__pycache__`` or its folder under the user's cache dir; only when
+neither is writable (importing a ``cache=True`` kernel then fails) :func:`configure` sets
+``NUMBA_CACHE_DIR`` to a private temp folder.
 """
 from __future__ import annotations
 

@@ -1,12 +1,7 @@
 """Numba kernels compiled once, in one process, before any worker needs them.
 
-:func:`warm` runs a tiny synthetic job through every stage and option that has kernels of
-its own (each ground filter, the noise tests, DSM/DTM/CHM, morphology with and without the
-files' classes), in this process, so numba compiles each kernel once and caches it where it
-caches (``NUMBA_CACHE_DIR``, else the package's ``__pycache__`` folders, else numba's folder
-under the user's cache dir). Worker processes started afterwards load them from there instead
-of each compiling the same kernels at the same time. :func:`cache_is_warm` tells, without
-compiling anything, whether that has been done for this code, this numba and this CPU.
+:func:`warm` runs tiny jobs through every stage and option with kernels of its own and writes
+a stamp; :func:`cache_is_warm` checks it against numba's index, compiling nothing. DESIGN.md.
 """
 from __future__ import annotations
 

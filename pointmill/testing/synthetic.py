@@ -1,38 +1,8 @@
-"""Synthetic LiDAR scenes with known ground truth: test cities, forests and hillsides.
+"""Synthetic LiDAR scenes with known truth, for tests, benchmarks and the demo (not product code).
 
-A :class:`Scene` is an analytic world in a real projected CRS (metres): a smooth terrain
-function, non-overlapping rectangular buildings (flat or gabled roofs) and trees with
-ellipsoidal crowns. Every truth surface can be evaluated exactly at any coordinates,
-vectorised: :meth:`Scene.terrain`, :meth:`Scene.roof`, :meth:`Scene.canopy`,
-:meth:`Scene.surface`, :meth:`Scene.building_index`.
-
-:func:`sample_points` flies an airborne survey over the scene: pulses at a uniform
-(stratified) density hit the top surface; pulses into tree crowns give 1–4 returns, the
-last one often on the ground; pulses into tall low vegetation or across a roof's edge
-give a second, ground return; z carries Gaussian noise; about 1 % of points are high
-(birds) or low (multipath) outliers; optional round data voids (water) give no returns.
-Each point keeps its truth class and a truth ground flag.
-:func:`write_tiles` writes the points as LAS 1.4 / point format 6 tiles (LAZ by default)
-on an origin-aligned grid, optionally some tiles in another CRS.
-
-Geometry conventions
-- ``Building``: rectangle centred on (cx, cy); ``length`` along the long axis, which is
-  rotated ``angle`` radians anticlockwise from +x; ``width`` across it (width <= length).
-  ``base`` is the absolute z the building stands on: the highest terrain under its
-  footprint, so that every roof is at least ``height`` above the ground around it. The
-  eave (flat roof) is at ``base + height``; a gabled roof rises linearly from the eaves
-  (the long sides) to a ridge ``ridge`` metres higher along the long axis.
-- ``Tree``: ellipsoid crown of horizontal radius ``crown_radius`` and vertical extent
-  ``crown_depth``, whose apex is ``height`` above the terrain at the stem (x, y). Seen from
-  above, the crown's top surface drops from the apex to ``height - crown_depth / 2`` at
-  its rim. Trees are spaced so that no apex lies inside another crown: the apex is the
-  top of the surface there (what :meth:`Scene.tree_tops` reports).
-- Buildings never overlap each other, and no crown comes within 1 m of a footprint.
-- Forest kinds carry patchy low vegetation (``Scene.understory``, about 25 % cover,
-  0.1–2 m high, under crowns too): part of the surface, never of the terrain.
-- Truth evaluation runs in numba kernels (compiled once, cached next to this module).
-
-Everything is seeded and deterministic: the same arguments give bit-identical arrays.
+:func:`make_scene` builds an analytic world (terrain, buildings, trees) whose truth surfaces
+evaluate exactly; :func:`sample_points` flies a seeded survey over it; :func:`write_tiles`
+writes LAS/LAZ tiles. Same arguments, bit-identical arrays. Conventions: DESIGN.md.
 """
 from __future__ import annotations
 
