@@ -7,7 +7,7 @@ import importlib
 import logging
 import sys
 
-from pointmill.catalog.errors import PointmillError
+from pointmill.errors import PointmillError
 
 # Modules that add sub-commands; each defines register(subparsers).
 COMMAND_MODULES = [
@@ -16,6 +16,7 @@ COMMAND_MODULES = [
     "pointmill.service.cmd_ground",
     "pointmill.service.cmd_service",
     "pointmill.service.cmd_export",
+    "pointmill.service.cmd_warmup",
 ]
 
 

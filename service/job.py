@@ -12,10 +12,11 @@ from pathlib import Path
 from typing import Iterator
 
 from pointmill.catalog.db import Catalog
-from pointmill.catalog.errors import CatalogError
+from pointmill.errors import CatalogError
 from pointmill.catalog.grid import MosaicLayout, TileGrid
 from pointmill.catalog.plan import ChunkTask, Plan, catalog_extent, plan_chunks
 
+from .area import job_area
 from .spec import LIBRARY_LIMITS, JobSpec, Limits, SpecError
 
 log = logging.getLogger(__name__)
@@ -52,21 +53,12 @@ class PreparedJob:
 
 
 def _area_bbox_and_tiles(spec: JobSpec, catalog: Catalog, grid: TileGrid):
-    if spec.area is None:
+    """(bbox in the mosaic CRS, the polygon in the mosaic CRS or None) of the job's area (:mod:`.area`)."""
+    area = job_area(spec)
+    if area is None:
         return catalog_extent(catalog, spec.crs), None
-    if isinstance(spec.area, list):
-        return tuple(spec.area), None
-    from shapely.geometry import shape
-
-    geom = shape(spec.area)
-    area_crs = spec.area.get("crs") if isinstance(spec.area.get("crs"), str) else None
-    if area_crs:
-        from pyproj import Transformer
-        from shapely.ops import transform
-
-        tr = Transformer.from_crs(area_crs, spec.crs, always_xy=True)
-        geom = transform(tr.transform, geom)
-    return geom.bounds, geom  # the plan keeps the tiles that meet the polygon (Plan.keep_meeting)
+    area = area.in_crs(spec.crs)
+    return area.bbox, area.geometry  # the plan keeps the tiles that meet a polygon (Plan.keep_meeting)
 
 
 def affected_tiles(catalog: Catalog, layout: MosaicLayout, crs: str, buffer: float, since_scan: int
@@ -282,7 +274,7 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         dtm_thin=spec.dtm.thin,
         morphology_params=spec.morphology_params() if "morphology" in spec.products else None,
         grid_dir=spec.grid_dir,
-        helmert=tuple((src, h) for src in transforms if (h := spec.helmert_for(src)) is not None),
+        transforms=tuple(transforms.items()),
         mosaic_id=mosaic_id,
     )
     extras = {
@@ -291,7 +283,8 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         "buffer": buffer,
         "mode": spec.mode,
         "transforms": {src[:80]: {"description": tp.description, "accuracy_m": tp.accuracy, "noop": tp.noop,
-                                  "vertical": tp.vertical} for src, tp in transforms.items()},
+                                  "vertical": tp.vertical, "pipeline": tp.pipeline}
+                       for src, tp in transforms.items()},
         "warnings": warnings,
         "quarantined_files": quarantined,
         "max_points_per_chunk": {"estimate": round(points), "chunk": where},

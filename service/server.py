@@ -2,7 +2,7 @@
 
 :class:`Service` owns the store and one Dask client shared by its jobs. Job runner threads
 (``concurrent_jobs`` of them) claim queued jobs and run them with
-:func:`service.runner.run_job`, writing the ledger as chunks finish. On start, jobs left
+:func:`pointmill.service.jobs.run`, writing the ledger as chunks finish. On start, jobs left
 ``running`` by a previous process (it crashed or was killed) are resumed first: chunks the
 ledger holds as done are not recomputed. A clean shutdown halts running jobs without
 ending them, so they too resume on the next start.
@@ -16,7 +16,7 @@ import threading
 import time
 from typing import Callable
 
-from .errors import ServiceError
+from pointmill.errors import ServiceError
 from .machine import JobState, RetryPolicy
 from .schedules import Scheduler, ScheduleSpec
 from .spec import JobSpec, SpecError
@@ -37,7 +37,7 @@ def check_against_catalog(spec: JobSpec, limits=None) -> None:
     import sqlite3
 
     from pointmill.catalog.db import Catalog
-    from pointmill.catalog.errors import CatalogError
+    from pointmill.errors import CatalogError
 
     try:
         cat = Catalog(spec.catalog, readonly=True)
@@ -56,12 +56,14 @@ def check_against_catalog(spec: JobSpec, limits=None) -> None:
 
 def _check_catalog(cat, spec: JobSpec, limits) -> None:
     import numpy as np
-    from pyproj import Transformer
 
-    from pointmill.catalog.errors import CatalogError
     from pointmill.catalog.plan import catalog_extent, file_boxes_in
+    from pointmill.errors import CatalogError
 
-    if spec.area is None:
+    from .area import job_area
+
+    area = job_area(spec)
+    if area is None:
         if not any(True for _ in cat.files("ok")):
             raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
         if limits is not None:
@@ -74,23 +76,9 @@ def _check_catalog(cat, spec: JobSpec, limits) -> None:
                 raise SpecError(errors)
         ids = None
     else:
-        if isinstance(spec.area, list):
-            bbox, crs = spec.area, spec.crs
-        else:
-            from shapely.geometry import shape
-
-            bbox = shape(spec.area).bounds
-            crs = spec.area.get("crs") if isinstance(spec.area.get("crs"), str) else spec.crs
-        try:
-            tr = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
-            lonlat = tr.transform_bounds(*bbox, densify_pts=21)
-        except Exception as exc:  # noqa: BLE001
-            raise SpecError([("area", f"cannot place the area {list(bbox)} ({crs}) on the globe: {exc}")]) from None
-        if not all(np.isfinite(lonlat)):
-            raise SpecError([("area", f"the area {list(map(float, bbox))} ({crs}) lies outside the CRS's domain")])
-        ids = cat.query_lonlat(lonlat)
+        ids = cat.query_lonlat(area.lonlat_bounds())
         if not ids:
-            raise SpecError([("area", f"the area {list(map(float, bbox))} lies outside every usable file of the "
+            raise SpecError([("area", f"the area {list(map(float, area.bbox))} lies outside every usable file of the "
                                       f"catalogue {spec.catalog}")])
     if limits is None:
         return
@@ -211,7 +199,7 @@ class Service:
             if self._client is None:
                 from distributed import Client
 
-                from .runner import make_local_cluster
+                from .cluster import make_local_cluster
 
                 if self.settings.scheduler:
                     self._client = Client(self.settings.scheduler, timeout="30s")
@@ -332,8 +320,12 @@ class Service:
                     pass
 
     def run_one(self, job: JobRecord) -> JobState:
-        """Run (or resume) one claimed job to its end; returns the state it was left in."""
-        from .runner import run_job
+        """Run (or resume) one claimed job to its end; returns the state it was left in.
+
+        The job goes through :func:`pointmill.service.jobs.run`, the path every job takes, so its
+        report lands in the mosaic (``pointmill:report``, with the job id) as well as in the store.
+        """
+        from . import jobs
 
         cancel = threading.Event()
         with self._lock:
@@ -353,19 +345,15 @@ class Service:
                 return JobState.FAILED
             log.info("job %s: %d chunks (run %d)", job.id, prepared.total, job.runs)
             s = self.settings
-            from .modes import with_mosaic_record
-
-            report = run_job(spec, prepared=prepared, client=self.dask_client(),
-                             ledger=with_mosaic_record(prepared, self.store.ledger(job.id)),
-                             progress=self._progress_writer(job.id, cancel), cancel=cancel, stop=self._stop,
-                             max_in_flight=s.max_in_flight,
-                             policy=RetryPolicy(max_attempts=s.max_attempts, base_delay=s.retry_delay),
-                             chunk_fn=self.chunk_fn, progress_interval=1.0)
+            report = jobs.run(spec, prepared=prepared, job_id=job.id, client=self.dask_client(),
+                              ledger=self.store.ledger(job.id), progress=self._progress_writer(job.id, cancel),
+                              cancel=cancel, stop=self._stop, max_in_flight=s.max_in_flight,
+                              policy=RetryPolicy(max_attempts=s.max_attempts, base_delay=s.retry_delay),
+                              chunk_fn=self.chunk_fn, progress_interval=1.0)
             if report.state is JobState.RUNNING:  # halted by stop(): resumed on the next start
                 log.info("job %s halted; it resumes on the next start", job.id)
                 return JobState.RUNNING
-            d = report.to_dict()
-            d["job_id"] = job.id
+            d = jobs.report_dict(report, job.id)
             self.store.set_progress(job.id, self._progress_dict(report))
             self.store.set_state(job.id, report.state, error=report.error, report=d)
             log.info("job %s %s", job.id, report.state.value)

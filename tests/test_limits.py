@@ -3,10 +3,8 @@ the library (generous) and the service (tighter); planning that streams: a natio
 never costs one object per tile of its bounding box."""
 from __future__ import annotations
 
-import tempfile
 import tracemalloc
 
-import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 

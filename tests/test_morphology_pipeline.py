@@ -39,6 +39,7 @@ def _layer(g, name):
     return g[name] if name in g else g["morphology"][name]
 
 
+@pytest.mark.slow
 def test_morphology_layers_seam_free_one_vs_nine_chunks(runs):
     _, out = runs
     a, b = out[300.0], out[100.0]
@@ -50,6 +51,7 @@ def test_morphology_layers_seam_free_one_vs_nine_chunks(runs):
     assert _layer(a, "lambda_f").shape == (8, 6, 6)
 
 
+@pytest.mark.slow
 def test_morphology_matches_the_scene(runs):
     scene, out = runs
     g = out[100.0]
@@ -82,6 +84,7 @@ def test_morphology_cell_must_divide_the_tile():
                        "products": ["dsm", "dtm", "morphology"], "morphology": {"cell": 100.0}})
 
 
+@pytest.mark.slow
 def test_exports_from_the_mosaic(runs, tmp_path):
     """COG + STAC item, footprints (GeoParquet) and UMEP tables from the morphology mosaic."""
     import json
