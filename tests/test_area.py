@@ -41,7 +41,6 @@ def test_polygon_in_another_crs_is_carried_into_the_mosaic_crs_and_selects_the_t
 
 
 def test_unreadable_geojson_is_refused_naming_the_area():
-    spec = JobSpec.parse({**BASE, "area": {"type": "Polygon", "coordinates": [[[0, 0], [1]]]}})
-    with pytest.raises(SpecError) as e:
-        job_area(spec)
+    with pytest.raises(SpecError) as e:  # refused when the spec is parsed, before any area is built
+        JobSpec.parse({**BASE, "area": {"type": "Polygon", "coordinates": [[[0, 0], [1]]]}})
     assert [f for f, _ in e.value.errors] == ["area"]

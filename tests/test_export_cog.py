@@ -64,6 +64,7 @@ def _validate(path):
         pytest.skip("GDAL's validator (python3-gdal) is not installed; rio-cogeo validated")
 
 
+@pytest.mark.cluster  # runs GDAL's own tools in a process
 def test_dsm_cog_is_valid_equal_to_the_mosaic_and_overviews_keep_sparse_data(mosaic, tmp_path):
     paths = export(mosaic, "cog", tmp_path / "dsm.tif", layer="dsm")
     assert [p.name for p in paths] == ["dsm.tif", "dsm.json"]
@@ -88,6 +89,7 @@ def test_dsm_cog_is_valid_equal_to_the_mosaic_and_overviews_keep_sparse_data(mos
         assert ds.tags()["pointmill_overviews"] == "max of the valid children"
 
 
+@pytest.mark.cluster  # runs GDAL's own tools in a process
 def test_dtm_filled_cells_are_masked_or_nodata(mosaic, tmp_path):
     dtm = mosaic.read("dtm").data
     fl = mosaic.read("dtm_filled", masked=False).data
@@ -111,6 +113,7 @@ def test_dtm_filled_cells_are_masked_or_nodata(mosaic, tmp_path):
                                       reduce2(np.where(fl == 1, np.nan, dtm), "mean").astype(np.float32))
 
 
+@pytest.mark.cluster  # runs GDAL's own tools in a process
 def test_morphology_layers_any_level_any_bbox(mosaic, tmp_path):
     (p, item) = export(mosaic, "cog", tmp_path / "lp.tif", layer="lambda_p")
     _validate(p)

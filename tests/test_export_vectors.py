@@ -62,7 +62,8 @@ def _ogrinfo(path):
     return count, out
 
 
-@pytest.mark.parametrize("suffix", [".gpkg", ".fgb", ".parquet"])
+@pytest.mark.parametrize("suffix", [pytest.param(".gpkg", marks=pytest.mark.cluster),
+                                    pytest.param(".fgb", marks=pytest.mark.cluster), ".parquet"])
 def test_footprints_in_every_format(mosaic, tmp_path, suffix):
     import pyogrio.raw
 
@@ -87,6 +88,7 @@ def test_footprints_in_every_format(mosaic, tmp_path, suffix):
 
 
 @pytest.mark.parametrize("suffix", [".gpkg", ".fgb"])
+@pytest.mark.cluster  # runs GDAL's own tools in a process
 def test_morphology_grid_polygons_carry_every_layer(mosaic, tmp_path, suffix):
     import pyogrio.raw
     import shapely
@@ -121,6 +123,7 @@ def _qgis_create_grid(xmin, ymin, xmax, ymax, spacing):
     return out
 
 
+@pytest.mark.cluster  # runs GDAL's own tools in a process
 def test_umep_tables_in_current_umeps_layout_join_the_grid(mosaic, tmp_path):
     """The layout UMEP writes and its readers expect: UMEP-dev/UMEP-processing,
     preprocessor/imagemorphparms_algorithm.py (commit a17d3e0), processAlgorithm:

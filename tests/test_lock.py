@@ -57,6 +57,7 @@ def test_a_folder_at_the_lock_path_is_refused(tmp_path):
             pass
 
 
+@pytest.mark.cluster  # starts a process
 def test_the_lock_file_of_a_dead_process_is_taken_over(tmp_path):
     """SIGKILL leaves the file behind (no unlink) but the kernel dropped its flock."""
     code = (f"import os, signal\nfrom pointmill.service.lock import output_lock\n"

@@ -24,7 +24,7 @@ except ModuleNotFoundError:  # tests/ on sys.path
 SPEC = {"catalog": "/c.sqlite", "output": "/o.zarr", "crs": "EPSG:25832"}
 
 
-@pytest.fixture(params=["memory", "sqlite", "postgresql"])
+@pytest.fixture(params=["memory", "sqlite", pytest.param("postgresql", marks=pytest.mark.cluster)])
 def store(request, tmp_path):
     if request.param == "memory":
         s = MemoryStore()
@@ -36,7 +36,7 @@ def store(request, tmp_path):
     s.close()
 
 
-@pytest.fixture(params=["sqlite", "postgresql"])
+@pytest.fixture(params=["sqlite", pytest.param("postgresql", marks=pytest.mark.cluster)])
 def durable(request, tmp_path):
     """How to open (and reopen) a durable store: a URL for each backend."""
     if request.param == "sqlite":
@@ -171,6 +171,7 @@ def test_sqlite_uses_wal_and_survives_reopen(tmp_path):
 
 
 @pytest.mark.cluster
+@pytest.mark.cluster  # starts a process
 def test_sqlite_commits_survive_sigkill(tmp_path):
     p = tmp_path / "svc.sqlite"
     code = textwrap.dedent(f"""
@@ -254,6 +255,7 @@ def test_durable_store_survives_reopen(durable, tmp_path):
     s2.close()
 
 
+@pytest.mark.cluster  # starts a process
 def test_durable_commits_survive_sigkill(durable, tmp_path):
     code = textwrap.dedent(f"""
         import os, signal
@@ -346,6 +348,7 @@ def test_odd_keys_and_values(store, tmp_path):
     assert store.get_job(j.id).spec == {"name": "é\x00"} and store.get_job(j.id).name == "naïve"
 
 
+@pytest.mark.cluster  # starts a process
 def test_config_selects_the_backend_by_url(postgres_url, tmp_path):
     from pointmill.service.config import load_settings
     from pointmill.service.pgstore import PostgresStore
