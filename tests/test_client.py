@@ -216,7 +216,8 @@ def test_served_job_stores_its_report_in_the_mosaic(tmp_path, dask_client):
     write_scene(tmp_path / "laz", seed=5, bounds=tuple(area), density=4, tile=40)
     with Catalog(tmp_path / "cat.sqlite") as cat:
         scan(cat, [tmp_path / "laz"])
-    s = load_settings(None, store=str(tmp_path / "svc.sqlite"), poll_interval=0.05, retry_delay=0.05)
+    s = load_settings(None, store=str(tmp_path / "svc.sqlite"), poll_interval=0.05, retry_delay=0.05,
+                      input_roots=[str(tmp_path)], output_roots=[str(tmp_path)])
     svc = Service(s, client=dask_client, checker=lambda spec: None)  # the real prepare_job and run_chunk
     job = svc.submit({"catalog": str(tmp_path / "cat.sqlite"), "output": str(tmp_path / "served.zarr"),
                       "crs": "EPSG:25832", "area": area, "tile": 20.0, "cell": 1.0, "buffer": 10.0})

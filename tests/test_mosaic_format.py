@@ -68,6 +68,7 @@ def _expected(path, layer):
 
 
 @pytest.mark.slow  # the module's pipeline mosaic takes ~15 s once
+@pytest.mark.cluster  # runs gdalinfo in a process
 @pytest.mark.parametrize("layer, array", [("dtm", "/dtm"), ("lambda_p", "/morphology/lambda_p")])
 def test_gdal36_gdalinfo_and_values(mosaic, tmp_path, layer, array):
     exe, version = _gdal36()
@@ -88,6 +89,7 @@ def test_gdal36_gdalinfo_and_values(mosaic, tmp_path, layer, array):
 
 
 @pytest.mark.slow  # the module's pipeline mosaic takes ~15 s once
+@pytest.mark.cluster  # runs gdalinfo in a process
 def test_gdal36_reads_flags_overviews_and_directions(mosaic):
     exe, version = _gdal36()
     info = json.loads(subprocess.check_output([exe, "-json", f'ZARR:"{mosaic}":/dtm_filled'], text=True))
@@ -242,6 +244,7 @@ os._exit(0)  # PyQGIS 3.22 may crash while tearing down offscreen
 """
 
 
+@pytest.mark.cluster  # runs PyQGIS in a process
 @pytest.mark.slow  # the module's pipeline mosaic takes ~15 s once
 def test_qgis_opens_the_mosaic(mosaic, tmp_path):
     """Headless PyQGIS (Debian's python3-qgis, QGIS 3.22) lists the mosaic's layers and opens the DTM
