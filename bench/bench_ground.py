@@ -48,7 +48,7 @@ def _load(path):
     from pointmill.workers.ground.evaluate import _read_metric, _withheld
 
     las = laspy.read(str(path))
-    x, y, z = _read_metric(las)
+    x, y, z, _ = _read_metric(las)
     cls = np.asarray(las.classification)
     keep = ~(np.isin(cls, (7, 18)) | _withheld(las))
     return dict(x=x[keep], y=y[keep], z=z[keep], cls=cls[keep], rn=np.asarray(las.return_number)[keep],

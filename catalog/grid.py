@@ -34,16 +34,26 @@ class TileGrid:
         t = self.tile
         return (ti * t, tj * t, (ti + 1) * t, (tj + 1) * t)
 
-    def tiles_covering(self, bbox) -> tuple[int, int, int, int]:
-        """Inclusive tile index range (ti0, tj0, ti1, tj1) covering ``bbox`` (xmin, ymin, xmax, ymax)."""
+    def tiles_covering(self, bbox, closed: bool = False) -> tuple[int, int, int, int]:
+        """Inclusive tile index range (ti0, tj0, ti1, tj1) covering ``bbox`` (xmin, ymin, xmax, ymax).
+
+        Tiles are half-open, so a half-open area [xmin, xmax) ends in the tile holding the
+        last point before xmax. ``closed``: the area includes its east and north edges (a
+        data extent: the bounds of the points, which may lie exactly on them), so it ends
+        in the tile holding xmax itself.
+        """
         xmin, ymin, xmax, ymax = bbox
         if not (xmax > xmin and ymax > ymin):
             raise GridError(f"empty area {bbox}")
         t = self.tile
         ti0 = math.floor(xmin / t)
         tj0 = math.floor(ymin / t)
-        ti1 = math.ceil(xmax / t) - 1
-        tj1 = math.ceil(ymax / t) - 1
+        if closed:
+            ti1 = math.floor(xmax / t)
+            tj1 = math.floor(ymax / t)
+        else:
+            ti1 = math.ceil(xmax / t) - 1
+            tj1 = math.ceil(ymax / t) - 1
         return ti0, tj0, max(ti0, ti1), max(tj0, tj1)
 
 
@@ -61,8 +71,9 @@ class MosaicLayout:
     tj1: int
 
     @classmethod
-    def covering(cls, grid: TileGrid, bbox) -> "MosaicLayout":
-        return cls(grid, *grid.tiles_covering(bbox))
+    def covering(cls, grid: TileGrid, bbox, closed: bool = False) -> "MosaicLayout":
+        """The tiles covering ``bbox`` (``closed``: see :meth:`TileGrid.tiles_covering`)."""
+        return cls(grid, *grid.tiles_covering(bbox, closed))
 
     @property
     def ntiles_x(self) -> int:

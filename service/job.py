@@ -165,7 +165,8 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
             if spec.mode != "incremental" or spec.area is not None:
                 raise
             bbox, tiles = None, None  # every file is gone: the mosaic's own layout is updated (to NaN)
-        layout = MosaicLayout.covering(grid, bbox) if bbox is not None else None
+        # a data extent (no explicit area) holds the points on its east and north edges too
+        layout = MosaicLayout.covering(grid, bbox, closed=spec.area is None) if bbox is not None else None
         buffer = spec.effective_buffer()
         empty_tiles = None
         incremental = None
@@ -210,7 +211,7 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         output=spec.output, layout=layout, crs_wkt=crs_wkt, products=tuple(spec.products), buffer=buffer,
         ground_method=spec.ground.method, ground_params=ground_params, noise_params=spec.noise_params(),
         dsm_fill_holes=spec.dsm.fill_holes, dtm_max_edge=spec.dtm.max_edge, dtm_fill=spec.dtm.fill,
-        dtm_thin=spec.dtm.thin,
+        dtm_thin=spec.dtm.thin, dtm_max_gap=spec.dtm.max_gap, dtm_max_fill=spec.dtm.max_fill,
         morphology_params=spec.morphology_params() if "morphology" in spec.products else None,
         grid_dir=spec.grid_dir,
         helmert=tuple((src, h) for src in transforms if (h := spec.helmert_for(src)) is not None),

@@ -60,11 +60,23 @@ class DsmSpec(_Strict):
 
 
 class DtmSpec(_Strict):
-    """``[dtm]``: linear interpolation in a Delaunay TIN of the ground points."""
+    """``[dtm]``: linear interpolation in a Delaunay TIN of the ground points.
 
-    max_edge: float | None = Field(None, gt=0, description="drop triangles with an edge longer than this (m)")
+    A cell is interpolated inside a triangle whose circumscribed circle (which holds no
+    ground point) is at most ``max_gap`` across; other cells within ``max_fill`` of a ground
+    point take the nearest one's height and are flagged in ``dtm_filled``; the rest are
+    NaN. Both rules are local, so the DTM is the same in every tiling.
+    """
+
+    max_gap: float = Field(50.0, gt=0, le=1000, description=(
+        "widest gap in the ground (m) the TIN interpolates across: only triangles whose circumcircle is at "
+        "most this wide are used (so the DTM at a cell depends only on the ground within max_gap of it)"))
+    max_edge: float | None = Field(None, gt=0, description="also drop triangles with an edge longer than this (m)")
+    max_fill: float = Field(10.0, ge=0, le=1000, description=(
+        "other cells within this distance (m) of a ground point take the nearest one's height (flagged in "
+        "dtm_filled); further out the DTM is NaN"))
     fill: Literal["nearest", "none"] = Field(
-        "nearest", description="cells outside the TIN: nearest ground value, or left NaN")
+        "nearest", description="cells outside the kept triangles: nearest ground value within max_fill, or left NaN")
     thin: float = Field(1.0, ge=0, le=1, description=(
         "keep at most one ground point per square of thin × cell (the one nearest its centre) in the TIN; "
         "0 keeps every ground point"))
@@ -75,6 +87,12 @@ class DtmSpec(_Strict):
         if v > 0 and abs(1 / v - round(1 / v)) > 1e-9:
             raise ValueError("thin must be 0 or 1/k for a whole k (1, 0.5, 0.25...), so squares tile the cell")
         return v
+
+    def reach(self, cell: float) -> float:
+        """How far (m) a DTM cell depends on the ground points."""
+        from pointmill.workers.raster import dtm_reach
+
+        return dtm_reach(self.max_gap, self.max_fill if self.fill == "nearest" else 0.0, cell, self.thin)
 
 
 class HelmertSpec(_Strict):
@@ -121,7 +139,10 @@ class JobSpec(_Strict):
         None, description="[xmin, ymin, xmax, ymax] in the mosaic CRS, or a GeoJSON Polygon; default: the catalogue's extent")
     tile: float = Field(500.0, gt=0, description="tile (and Zarr chunk) size in metres")
     cell: float = Field(1.0, gt=0, description="raster cell size in metres")
-    buffer: float | None = Field(None, ge=0, description="chunk buffer in metres; default derived from the stages")
+    buffer: float | None = Field(None, ge=0, description="chunk buffer in metres; default: what the stages need")
+    allow_seams: bool = Field(False, description=(
+        "accept a buffer smaller than the stages need (faster; chunks may then differ from a single run "
+        "near their edges)"))
     products: list[str] = Field(default_factory=lambda: list(BASE_PRODUCTS))
     mode: Literal["full", "incremental"] = "full"
     changed_since: int | None = Field(None, description="scan id for mode = incremental")
@@ -233,23 +254,50 @@ class JobSpec(_Strict):
 
         return MorphologyParams(**self.morphology)
 
-    def derived_buffer(self) -> float:
-        """The buffer the stages need: the widest neighbourhood any of them uses, plus margin."""
-        needs = [
-            self.ground.params().neighbourhood(),
-            self.noise_params().neighbourhood(),
-            (self.dsm.fill_holes + 2) * self.cell,
-            self.dtm.max_edge or 0.0,
-            10.0,
-        ]
+    def stage_reaches(self) -> dict[str, float]:
+        """How far (m, in x and in y) each stage's result depends on its input points.
+
+        The stages chain: the ground filter reads the noise verdicts, the DTM the ground
+        classes, the morphology stage the DTM; so the chunk must hold the noise stage's
+        reach beyond the ground filter's, and so on.
+        """
+        want_dtm = bool({"dtm", "chm", "morphology"} & set(self.products))
+        out = {
+            "noise": self.noise_params().neighbourhood(),
+            "ground": self.ground.params().neighbourhood(),
+            "dsm": (self.dsm.fill_holes + 2) * self.cell,
+            "dtm": self.dtm.reach(self.cell) if want_dtm else 0.0,
+        }
         if "morphology" in self.products:
-            needs.append(self.morphology_params().neighbourhood(self.cell))
-        b = max(needs)
-        return math.ceil(b / self.cell) * self.cell
+            out["morphology"] = self.morphology_params().neighbourhood(self.cell) + 3 * self.cell
+        return out
+
+    def required_buffer(self) -> float:
+        """The smallest buffer with which every chunk equals a single run (whole cells)."""
+        r = self.stage_reaches()
+        morph = r.get("morphology", 0.0)
+        need = r["noise"] + max(r["dsm"], r["ground"] + r["dtm"] if r["dtm"] else 0.0) + morph
+        return math.ceil(need / self.cell - 1e-9) * self.cell
+
+    def derived_buffer(self) -> float:
+        """The default buffer: what the stages need."""
+        return self.required_buffer()
 
     def effective_buffer(self) -> float:
         b = self.derived_buffer() if self.buffer is None else self.buffer
         return math.ceil(b / self.cell - 1e-9) * self.cell
+
+    @model_validator(mode="after")
+    def _buffer(self):
+        if self.buffer is not None and not self.allow_seams:
+            need = self.required_buffer()
+            if self.effective_buffer() < need - 1e-9:
+                r = self.stage_reaches()
+                parts = ", ".join(f"{k} {v:g} m" for k, v in r.items() if v)
+                raise OptionError("buffer", f"{self.buffer:g} m is less than the {need:g} m the stages need "
+                                            f"({parts}, chained); give at least buffer = {need:g}, leave it out, "
+                                            f"or set allow_seams = true")
+        return self
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "JobSpec":

@@ -70,7 +70,7 @@ def test_forest_dtm_against_vendor_ground(name):
     from pointmill.workers.noise import classify_noise
 
     las = laspy.read(str(DATA / name))
-    x, y, z = _read_metric(las)
+    x, y, z, _ = _read_metric(las)
     cls = np.asarray(las.classification)
     keep = ~np.isin(cls, (7, 18))
     x, y, z, cls = x[keep], y[keep], z[keep], cls[keep]

@@ -1,21 +1,24 @@
 """Noise classification before ground filtering (points become class 7; nothing is deleted).
 
 Four tests, each *local*: the verdict for a point depends only on points within
-:meth:`NoiseParams.neighbourhood` metres of it, so a chunked run equals a single run.
+:meth:`NoiseParams.neighbourhood` metres of it (in x and in y), so a chunked run equals a
+single run.
 
 - **Statistical outliers** (as PDAL's ``filters.outlier`` ``statistical``, made local): the
   mean 3-D distance ``d`` to the ``sor_k`` nearest neighbours (neighbours further than
   ``sor_max_distance`` count as that distance) is compared with the mean μ and standard
   deviation σ of ``d`` over the points in a moving window of ``(2·sor_window_cells+1)²``
-  cells of ``sor_cell`` m (binned as floor(x / sor_cell), so it must divide the tile); a
-  point is an outlier when ``d > μ + sor_multiplier·σ`` and ``d > sor_min_ratio·μ``. A
-  global μ, σ would change with the chunk, hence the window.
+  cells of ``sor_cell`` m (cells floor(X / sor_cell) of the *absolute* coordinates, so
+  every chunk has the same windows whatever its tile size); a point is an outlier when
+  ``d > μ + sor_multiplier·σ`` and ``d > sor_min_ratio·μ``. A global μ, σ would change
+  with the chunk, hence the window; the sums are fixed-point integers, so they do not
+  depend on the order the chunk holds its points in.
 - **Isolated points**: fewer than ``isolated_min_neighbours`` other points within
   ``isolated_radius`` m (3-D) *and* within ``isolated_ratio`` times the local mean k-NN
   distance μ, in a window where most points do have such neighbours (so that a sparse or
   thinned cloud is not isolated everywhere).
-- **Low outliers**: the lowest point of each ``low_cell`` cell (floor(x / low_cell), so it
-  must divide the tile) is what counts; a point is low noise when fewer than
+- **Low outliers**: the lowest point of each ``low_cell`` cell (floor(X / low_cell) of the
+  absolute coordinates) is what counts; a point is low noise when fewer than
   ``low_rank − 1`` of the other cells within ``low_radius`` m (and the lowest other point
   of its own cell) have their lowest point below ``z + low_threshold``: a lone point, or a
   cluster in fewer than ``low_rank − 1`` cells, far below everything around it. Canopy and
@@ -67,14 +70,22 @@ class NoiseParams(BaseModel):
     high_rank: int = Field(2, ge=2, le=32, description="the same for high noise")
 
     def neighbourhood(self) -> float:
+        """How far (m, in x and in y: the chunk buffer is a box) a point's verdict depends
+        on other points.
+
+        SOR and isolated: the window reaches ``sor_window_cells`` cells beyond the point's
+        own cell, and every point in it needs its k-NN distances (within the bound).
+        Low/high: each pass looks h = ceil(low_radius / low_cell) cells around the
+        point's cell, at cells whose lowest point the previous pass may have removed.
+        """
         r = 0.0
         if self.enabled:
             if self.sor or self.isolated:  # both use the windowed statistics of k-NN distances
                 bound = max(self.sor_max_distance, self.isolated_radius)
-                r = max(r, (self.sor_window_cells + 1) * self.sor_cell * math.sqrt(2) + bound)
+                r = max(r, (self.sor_window_cells + 1) * self.sor_cell + bound)
             if self.low or self.high:
-                one = (math.ceil(self.low_radius / self.low_cell - 1e-9) + 1) * self.low_cell * math.sqrt(2)
-                r = max(r, self.low_passes * one)
+                h = max(1, math.ceil(self.low_radius / self.low_cell - 1e-9))
+                r = max(r, (self.low_passes * h + 1) * self.low_cell)
         return r
 
 
@@ -546,15 +557,15 @@ def _knn_mean(x, y, z, k: int, bound: float, nmean: int, cap: float, jcol: int =
 
 
 @numba.njit(cache=True, nogil=True)
-def _window_cells(x, y, cell):
-    """Cell floor(x / cell), floor(y / cell) of each point as a flat index (the grid shifted
-    to start at 0), and the grid's rows and columns."""
+def _window_cells(x, y, cell, ox, oy):
+    """Cell floor(X / cell), floor(Y / cell) of each point (X = x + ox: absolute) as a flat
+    index (the grid shifted to start at 0), and the grid's rows and columns."""
     n = x.shape[0]
     gx = np.empty(n, np.int64)
     gy = np.empty(n, np.int64)
     for i in range(n):
-        gx[i] = np.int64(np.floor(x[i] / cell))
-        gy[i] = np.int64(np.floor(y[i] / cell))
+        gx[i] = np.int64(np.floor((x[i] + ox) / cell))
+        gy[i] = np.int64(np.floor((y[i] + oy) / cell))
     gx0, gy0 = gx.min(), gy.min()
     nc = gx.max() - gx0 + 1
     nr = gy.max() - gy0 + 1
@@ -564,33 +575,43 @@ def _window_cells(x, y, cell):
     return flat, nr, nc
 
 
+# fixed-point scales of the window sums (d <= 100 m: sums stay exact up to ~2·10^7 points
+# per window); integers add up to the same total in any order, floats do not
+_S1 = 2.0 ** 32
+_S2 = 2.0 ** 24
+
+
 @numba.njit(cache=True, nogil=True)
 def _cell_sums(flat, ncell, d):
-    """Per cell: number of points, sum of d, sum of d² (added in point order)."""
-    acc = np.zeros((ncell, 3))
+    """Per cell: number of points, sum of d, sum of d², in fixed point (int64)."""
+    acc = np.zeros((ncell, 3), np.int64)
     for i in range(flat.shape[0]):
         c = flat[i]
         v = d[i]
-        acc[c, 0] += 1.0
-        acc[c, 1] += v
-        acc[c, 2] += v * v
+        acc[c, 0] += 1
+        acc[c, 1] += np.int64(math.floor(v * _S1 + 0.5))
+        acc[c, 2] += np.int64(math.floor(v * v * _S2 + 0.5))
     return acc
 
 
-def _local_stats(x, y, d, p: NoiseParams, cells=None) -> tuple[np.ndarray, np.ndarray]:
-    """Mean and standard deviation of ``d`` over the points in each point's window of
-    (2·sor_window_cells+1)² cells of ``sor_cell`` m (``cells``: :func:`_window_cells`
-    of the points, if already known)."""
-    flat, nr, nc = cells if cells is not None else _window_cells(x, y, float(p.sor_cell))
+def _local_stats(x, y, d, p: NoiseParams, cells=None, origin=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and standard deviation of ``d`` (0 <= d <= 100) over the points in each point's
+    window of (2·sor_window_cells+1)² cells of ``sor_cell`` m (``cells``:
+    :func:`_window_cells` of the points, if already known)."""
+    if cells is None:
+        cells = _window_cells(np.asarray(x, np.float64), np.asarray(y, np.float64), float(p.sor_cell),
+                              float(origin[0]), float(origin[1]))
+    flat, nr, nc = cells
     acc = _cell_sums(flat, nr * nc, np.asarray(d, np.float64))
     box = _box_sums(acc.reshape(nr, nc, 3), p.sor_window_cells).reshape(-1, 3)
     with np.errstate(divide="ignore", invalid="ignore"):  # windows without points
-        mu = box[:, 1] / box[:, 0]
-        sd = np.sqrt(np.maximum(box[:, 2] / box[:, 0] - mu * mu, 0.0))
+        cnt = box[:, 0].astype(np.float64)
+        mu = box[:, 1] / _S1 / cnt
+        sd = np.sqrt(np.maximum(box[:, 2] / _S2 / cnt - mu * mu, 0.0))
     return mu[flat], sd[flat]
 
 
-def _sor_isolated(x, y, z, p: NoiseParams) -> tuple[np.ndarray, np.ndarray]:
+def _sor_isolated(x, y, z, p: NoiseParams, origin=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     n = len(x)
     if n < 2 or not (p.sor or p.isolated):
         return np.zeros(n, bool), np.zeros(n, bool)
@@ -604,7 +625,7 @@ def _sor_isolated(x, y, z, p: NoiseParams) -> tuple[np.ndarray, np.ndarray]:
     jcol = j if (p.isolated and j < kk) else -1
     # d = mean of min(knn distance, sor_max_distance) over the sor_k nearest, without the (n, k) arrays
     d, dist_j = _knn_mean(x, y, z, kk, bound, min(p.sor_k, kk), p.sor_max_distance, jcol)
-    cells = _window_cells(x, y, float(p.sor_cell))
+    cells = _window_cells(x, y, float(p.sor_cell), float(origin[0]), float(origin[1]))
     mu, sd = _local_stats(x, y, d, p, cells)
     sor = np.zeros(n, bool)
     if p.sor:
@@ -621,15 +642,15 @@ def _sor_isolated(x, y, z, p: NoiseParams) -> tuple[np.ndarray, np.ndarray]:
 
 
 @numba.njit(cache=True, nogil=True)
-def _cell_grid(x, y, cell):
-    """Points sorted by cell floor(x / cell), floor(y / cell) (the grid shifted to start
-    at 0; counting sort, stable): (order, cell starts, ncx, ncy)."""
+def _cell_grid(x, y, cell, ox, oy):
+    """Points sorted by cell floor(X / cell), floor(Y / cell) (X = x + ox: absolute; the grid
+    shifted to start at 0; counting sort, stable): (order, cell starts, ncx, ncy)."""
     n = x.shape[0]
     gx = np.empty(n, np.int64)
     gy = np.empty(n, np.int64)
     for i in range(n):
-        gx[i] = np.int64(np.floor(x[i] / cell))
-        gy[i] = np.int64(np.floor(y[i] / cell))
+        gx[i] = np.int64(np.floor((x[i] + ox) / cell))
+        gy[i] = np.int64(np.floor((y[i] + oy) / cell))
     gx0, gy0 = gx.min(), gy.min()
     ncx = gx.max() - gx0 + 1
     ncy = gy.max() - gy0 + 1
@@ -808,7 +829,8 @@ def _outside_kernel(zs, ncx, ncy, start, h, dz, rank, passes):
     return flagged
 
 
-def _outside(x, y, z, cell: float, radius: float, dz: float, rank: int, passes: int, grid=None) -> np.ndarray:
+def _outside(x, y, z, cell: float, radius: float, dz: float, rank: int, passes: int, grid=None,
+             origin=(0.0, 0.0)) -> np.ndarray:
     """Points more than ``dz`` below the lowest points of (nearly) every cell around them.
 
     The window is the (2h+1)² cells of ``cell`` m around the point's cell, h =
@@ -820,7 +842,8 @@ def _outside(x, y, z, cell: float, radius: float, dz: float, rank: int, passes: 
     """
     h = max(1, math.ceil(radius / cell - 1e-9))
     order, start, ncx, ncy = grid if grid is not None else _cell_grid(np.asarray(x, np.float64),
-                                                                      np.asarray(y, np.float64), float(cell))
+                                                                      np.asarray(y, np.float64), float(cell),
+                                                                      float(origin[0]), float(origin[1]))
     fs = _outside_kernel(np.asarray(z, np.float64)[order], int(ncx), int(ncy), start, h, float(dz), int(rank),
                          int(passes))
     flagged = np.empty(len(fs), bool)
@@ -828,13 +851,14 @@ def _outside(x, y, z, cell: float, radius: float, dz: float, rank: int, passes: 
     return flagged
 
 
-def _low_high(x, y, z, p: NoiseParams) -> tuple[np.ndarray, np.ndarray]:
+def _low_high(x, y, z, p: NoiseParams, origin=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
     n = len(x)
     low = np.zeros(n, bool)
     high = np.zeros(n, bool)
     if n < 2 or not (p.low or p.high):
         return low, high
-    grid = _cell_grid(np.asarray(x, np.float64), np.asarray(y, np.float64), float(p.low_cell))
+    grid = _cell_grid(np.asarray(x, np.float64), np.asarray(y, np.float64), float(p.low_cell),
+                      float(origin[0]), float(origin[1]))
     z = np.asarray(z, np.float64)
     if p.low:
         low = _outside(x, y, z, p.low_cell, p.low_radius, p.low_threshold, p.low_rank, p.low_passes, grid)
@@ -843,8 +867,10 @@ def _low_high(x, y, z, p: NoiseParams) -> tuple[np.ndarray, np.ndarray]:
     return low, high
 
 
-def classify_noise(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: NoiseParams | None = None) -> np.ndarray:
-    """Boolean noise mask (True → class 7) of points in float64 local coordinates."""
+def classify_noise(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: NoiseParams | None = None, *,
+                   origin: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+    """Boolean noise mask (True → class 7) of points in float64 local coordinates
+    (``origin``: the absolute position of local (0, 0), which places the windows)."""
     p = params or NoiseParams()
     n = len(x)
     noise = np.zeros(n, bool)
@@ -854,17 +880,17 @@ def classify_noise(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: NoisePar
     y = np.asarray(y, np.float64)
     z = np.asarray(z, np.float64)
     if p.low or p.high:
-        low, high = _low_high(x, y, z, p)
+        low, high = _low_high(x, y, z, p, origin)
         noise |= low | high
     if p.sor or p.isolated:
-        sor, iso = _sor_isolated(x, y, z, p)
+        sor, iso = _sor_isolated(x, y, z, p, origin)
         noise |= sor | iso
     return noise
 
 
-def noise_report(x, y, z, params: NoiseParams | None = None) -> dict[str, np.ndarray]:
+def noise_report(x, y, z, params: NoiseParams | None = None, *, origin=(0.0, 0.0)) -> dict[str, np.ndarray]:
     """Each test's mask separately (for diagnostics and tests)."""
     p = params or NoiseParams()
-    low, high = _low_high(x, y, z, p)
-    sor, iso = _sor_isolated(x, y, z, p)
+    low, high = _low_high(x, y, z, p, origin)
+    sor, iso = _sor_isolated(x, y, z, p, origin)
     return {"low": low, "high": high, "isolated": iso, "sor": sor}

@@ -44,6 +44,8 @@ class JobContext:
     dtm_max_edge: float | None = None
     dtm_fill: str = "nearest"
     dtm_thin: float = 0.0
+    dtm_max_gap: float = 50.0
+    dtm_max_fill: float = 10.0
     morphology_params: Any = None
     grid_dir: str | None = None
     helmert: tuple = ()  # ((source CRS WKT, Helmert parameters), ...)
@@ -51,6 +53,12 @@ class JobContext:
     @property
     def window(self) -> raster.RasterWindow:
         return raster.RasterWindow(self.layout.grid.tile, self.layout.grid.cell, self.buffer)
+
+    def dtm_margin(self) -> float:
+        """Metres beyond the tile where the DTM is needed (the morphology stage's reach)."""
+        if "morphology" in self.products:
+            return self.morphology_params.neighbourhood(self.layout.grid.cell) + 3 * self.layout.grid.cell
+        return 0.0
 
 
 @dataclass
@@ -76,28 +84,45 @@ class ChunkProducts:
     timings: dict[str, float]
 
 
+def _near_tile(chunk: PointChunk, reach: float) -> np.ndarray:
+    """Mask of the points within ``reach`` m of the tile (in x and in y)."""
+    x0, y0, x1, y1 = chunk.local_tile_bounds
+    return (chunk.x >= x0 - reach) & (chunk.x <= x1 + reach) & (chunk.y >= y0 - reach) & (chunk.y <= y1 + reach)
+
+
 def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
-    """Every stage between reading and writing, on an in-memory chunk (pure: no I/O)."""
+    """Every stage between reading and writing, on an in-memory chunk (pure: no I/O).
+
+    Each stage sees the points that can matter to the next: the noise stage all of them,
+    the ground filter those within ``buffer − noise reach`` of the tile (further out the
+    noise verdicts are not final), the DTM the ground points within its own reach of the
+    cells it computes.
+    """
+    from dataclasses import replace
+
     from pointmill.workers.ground import classify_ground
     from pointmill.workers.noise import classify_noise
 
     t = {}
-    win = ctx.window
+    win = replace(ctx.window, origin=tuple(chunk.origin))
     tic = time.perf_counter()
     cls = chunk.classification.copy()
-    if len(chunk) and getattr(ctx.noise_params, "enabled", True):
-        noise = classify_noise(chunk.x, chunk.y, chunk.z, ctx.noise_params)
+    noise_params = ctx.noise_params
+    if len(chunk) and getattr(noise_params, "enabled", True):
+        noise = classify_noise(chunk.x, chunk.y, chunk.z, noise_params, origin=chunk.origin)
         cls[noise] = CLASS_NOISE
     t["noise"] = time.perf_counter() - tic
 
     tic = time.perf_counter()
     valid = cls != CLASS_NOISE
     ground = np.zeros(len(chunk), bool)
-    if valid.sum() >= 3:
-        g = classify_ground(chunk.x[valid], chunk.y[valid], chunk.z[valid], ctx.ground_method, ctx.ground_params,
-                            classification=chunk.classification[valid], return_number=chunk.return_number[valid],
-                            number_of_returns=chunk.number_of_returns[valid])
-        ground[np.nonzero(valid)[0][g]] = True
+    n_reach = noise_params.neighbourhood() if getattr(noise_params, "enabled", True) else 0.0
+    usable = valid & _near_tile(chunk, ctx.buffer - n_reach) if ctx.buffer - n_reach > 0 else valid
+    if usable.sum() >= 3:
+        g = classify_ground(chunk.x[usable], chunk.y[usable], chunk.z[usable], ctx.ground_method, ctx.ground_params,
+                            classification=chunk.classification[usable], return_number=chunk.return_number[usable],
+                            number_of_returns=chunk.number_of_returns[usable], origin=chunk.origin)
+        ground[np.nonzero(usable)[0][g]] = True
     cls[ground] = CLASS_GROUND
     cls[valid & ~ground & (cls == CLASS_GROUND)] = 1  # a file's ground the filter rejected
     t["ground"] = time.perf_counter() - tic
@@ -111,15 +136,13 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     t["dsm"] = time.perf_counter() - tic
     tic = time.perf_counter()
     if want_dtm:
-        # only the tile (plus a few cells for the nearest fill) is interpolated, unless the
-        # morphology stage needs heights above ground across the buffer
-        margin = 3 * win.cell
-        if "morphology" in ctx.products:
-            margin = ctx.morphology_params.neighbourhood(win.cell) + 3 * win.cell
-        d = raster.dtm(win, chunk.x[ground], chunk.y[ground], chunk.z[ground], max_edge=ctx.dtm_max_edge,
-                       fill=ctx.dtm_fill, margin=margin, thin=ctx.dtm_thin)
+        # only the tile is interpolated, unless the morphology stage needs heights above
+        # ground across the buffer
+        d = raster.dtm(win, chunk.x[ground], chunk.y[ground], chunk.z[ground], max_gap=ctx.dtm_max_gap,
+                       max_edge=ctx.dtm_max_edge, max_fill=ctx.dtm_max_fill, fill=ctx.dtm_fill,
+                       margin=ctx.dtm_margin(), thin=ctx.dtm_thin)
         layers["dtm"] = d.z
-        layers[DTM_FILLED] = d.filled
+        layers[DTM_FILLED] = d.flag
     t["dtm"] = time.perf_counter() - tic
     if want_dsm and want_dtm:
         layers["chm"] = raster.chm(layers["dsm"], layers["dtm"])

@@ -4,7 +4,10 @@ All rasters cover the *buffered* chunk on the global cell grid, north-up: with
 ``n = tile / cell`` and ``b = buffer / cell`` a raster has shape (n + 2b, n + 2b), its
 north-west corner sits at local (-buffer, tile + buffer), and the tile proper is
 ``[b:b+n, b:b+n]`` (see :class:`RasterWindow`). Cell (r, c) covers local
-x in [x0 + c·cell, x0 + (c+1)·cell) and y in (y1 − (r+1)·cell, y1 − r·cell].
+x in [x0 + c·cell, x0 + (c+1)·cell) and y in [y1 − (r+1)·cell, y1 − r·cell), half-open
+like the tiles. A point's cell comes from its *absolute* coordinate (local + origin,
+which recovers the file's float exactly), ``floor(X / cell)``, an integer no chunk can
+see differently.
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ class RasterWindow:
     tile: float
     cell: float
     buffer: float
+    origin: tuple[float, float] = (0.0, 0.0)  # absolute south-west corner of the tile
 
     @property
     def n(self) -> int:
@@ -49,10 +53,18 @@ class RasterWindow:
     def tile_slice(self) -> tuple[slice, slice]:
         return slice(self.b, self.b + self.n), slice(self.b, self.b + self.n)
 
+    @property
+    def global_corner(self) -> tuple[int, int]:
+        """Global cell indices (floor(X / cell), floor(Y / cell)) of column 0 and of row 0."""
+        c0 = int(round(self.origin[0] / self.cell)) - self.b
+        r0 = int(round(self.origin[1] / self.cell)) + self.n + self.b - 1
+        return c0, r0
+
     def cell_index(self, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(row, col, inside) of local points."""
-        col = np.floor((x - self.x0) / self.cell).astype(np.int64)
-        row = np.floor((self.y1 - y) / self.cell).astype(np.int64)
+        c0, r0 = self.global_corner
+        col = np.floor((np.asarray(x, np.float64) + self.origin[0]) / self.cell).astype(np.int64) - c0
+        row = r0 - np.floor((np.asarray(y, np.float64) + self.origin[1]) / self.cell).astype(np.int64)
         h, w = self.shape
         inside = (row >= 0) & (row < h) & (col >= 0) & (col < w)
         return row, col, inside
@@ -60,8 +72,9 @@ class RasterWindow:
     def flat_index(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Flat index row·width + col of the cell of each local point (as :meth:`cell_index`), −1 outside."""
         h, w = self.shape
-        return _flat_index(np.asarray(x, np.float64), np.asarray(y, np.float64), float(self.x0), float(self.y1),
-                           float(self.cell), h, w)
+        c0, r0 = self.global_corner
+        return _flat_index(np.asarray(x, np.float64), np.asarray(y, np.float64), float(self.origin[0]),
+                           float(self.origin[1]), c0, r0, float(self.cell), h, w)
 
     def centres(self) -> tuple[np.ndarray, np.ndarray]:
         """Local x of column centres and y of row centres."""
@@ -72,11 +85,11 @@ class RasterWindow:
 
 
 @numba.njit(cache=True, nogil=True)
-def _flat_index(x, y, x0, y1, cell, h, w):
+def _flat_index(x, y, ox, oy, c0, r0, cell, h, w):
     out = np.empty(x.shape[0], np.int64)
     for i in range(x.shape[0]):
-        c = math.floor((x[i] - x0) / cell)
-        r = math.floor((y1 - y[i]) / cell)
+        c = np.int64(math.floor((x[i] + ox) / cell)) - c0
+        r = r0 - np.int64(math.floor((y[i] + oy) / cell))
         out[i] = r * w + c if (0 <= r < h and 0 <= c < w) else -1
     return out
 
@@ -111,9 +124,11 @@ def fill_small_holes(grid: np.ndarray, max_width: int) -> np.ndarray:
     """Fill NaN holes no wider than ``max_width`` cells with the mean of their valid neighbours.
 
     Runs ceil(max_width / 2) passes of an 8-neighbour mean, each filling only cells that
-    touch a valid one, then puts back NaN in any hole wider than ``max_width`` (a hole is
-    a connected NaN region; its width is twice its largest distance to a valid cell).
-    Local: a cell's value depends only on cells within ``max_width`` of it.
+    touch a valid one, then puts back NaN in the wide parts of holes: the cells covered by
+    a disk of radius ρ = max_width / 2 + 0.5 cells holding no valid cell (a morphological
+    opening of the NaN mask, as two exact distance transforms). Local: a cell's value
+    depends only on cells within 2ρ + 1 of it (a hole's connectivity, which can run
+    anywhere, plays no part).
     """
     if max_width <= 0:
         return grid
@@ -121,10 +136,8 @@ def fill_small_holes(grid: np.ndarray, max_width: int) -> np.ndarray:
     nan = np.isnan(out)
     if not nan.any() or nan.all():
         return out
-    # holes wider than max_width: cells farther than max_width/2 from any valid cell, and
-    # every NaN cell connected to them
-    dist = ndimage.distance_transform_edt(nan)
-    wide_core = dist > (max_width / 2.0 + 0.5)
+    rho = max_width / 2.0 + 0.5
+    wide_core = ndimage.distance_transform_edt(nan) > rho  # the centres of data-free disks of radius rho
     k = np.ones((3, 3))
     passes = int(np.ceil(max_width / 2.0))
     for _ in range(passes):
@@ -137,10 +150,8 @@ def fill_small_holes(grid: np.ndarray, max_width: int) -> np.ndarray:
         fill = nan & (c > 0)
         out[fill] = s[fill] / c[fill]
     if wide_core.any():
-        labels, _ = ndimage.label(np.isnan(grid), structure=np.ones((3, 3)))
-        wide_labels = np.unique(labels[wide_core])
-        wide_labels = wide_labels[wide_labels > 0]
-        out[np.isin(labels, wide_labels)] = np.nan
+        wide = ndimage.distance_transform_edt(~wide_core) <= rho  # …and every cell those disks cover
+        out[wide & np.isnan(grid)] = np.nan
     return out
 
 
@@ -150,6 +161,24 @@ def dsm(win: RasterWindow, x, y, z, fill_holes: int = 3) -> np.ndarray:
 
 
 # -- DTM ---------------------------------------------------------------------------
+#
+# The DTM at a cell must depend only on the ground points near it, whatever the chunk.
+# A Delaunay triangle is kept only when its circumscribed circle (which holds no other
+# ground point) is at most ``max_gap`` across: such a triangle, and the fact that it
+# covers a cell centre, depend only on the ground points within ``max_gap`` of that
+# centre (removing points elsewhere never destroys an empty circle, and any point that
+# could break it lies inside the circle). Every other cell within ``max_fill`` of a ground
+# point takes the nearest one's height and is flagged; beyond, NaN. Keys and ties are
+# integers or absolute coordinates, never floats relative to a chunk.
+
+DEDUPE_TOL = 1e-3
+
+
+def _abs(v, o: float) -> np.ndarray:
+    """Absolute coordinates of local ones: exactly the reader's floats (local = absolute − origin
+    is exact, since both are close multiples of the absolute value's ulp)."""
+    return np.asarray(v, np.float64) + float(o)
+
 
 def _spread_bits(v: np.ndarray) -> np.ndarray:
     v = v & np.uint64(0xFFFFFFFF)
@@ -161,45 +190,47 @@ def _spread_bits(v: np.ndarray) -> np.ndarray:
     return v
 
 
-def morton_dedupe(x, y, z, tol: float = 1e-3):
+def morton_dedupe(x, y, z, tol: float = DEDUPE_TOL, origin=(0.0, 0.0)):
     """Points in Z-order (fast incremental Delaunay insertion), one per ``tol`` xy cell: the lowest.
 
-    The Z-order key is computed on the global ``tol`` grid (local coordinates are offsets
-    from a tile corner, so the key of a point differs between chunks only by a constant
-    bit pattern and duplicates are adjacent in any chunk). Keeping the lowest of
-    coincident points is order-independent, which keeps chunked runs identical.
+    Cells and the Z-order key come from absolute coordinates (``origin`` + local), so two
+    points are in the same relative order in every chunk that holds both: startinpy then
+    resolves co-circular and near-duplicate points the same way everywhere. Among
+    coincident points the lowest is kept (then the lowest x, then y): a rule no chunk can
+    see differently.
     """
-    kx = np.floor(x / tol).astype(np.int64)
-    ky = np.floor(y / tol).astype(np.int64)
-    kx -= kx.min()
-    ky -= ky.min()
+    X, Y = _abs(x, origin[0]), _abs(y, origin[1])
+    kx = np.floor(X / tol).astype(np.int64)
+    ky = np.floor(Y / tol).astype(np.int64)
+    # the low 32 bits of the global keys (a wrap every 4295 km only slows insertion there)
     code = _spread_bits(kx.astype(np.uint64)) | (_spread_bits(ky.astype(np.uint64)) << np.uint64(1))
-    order = np.argsort(code)
+    order = np.argsort(code, kind="stable")
     sc = code[order]
     dup = sc[1:] == sc[:-1]
     if dup.any():
-        # coincident points (rare): keep each group's lowest z; groups are already contiguous,
-        # so a stable sort by (group, z) keeps the Z-order between groups
+        # coincident points (rare): keep each group's lowest z (ties: lowest x, then y); groups
+        # are contiguous, so a sort by (group, z, x, y) keeps the Z-order between groups
         gid = np.cumsum(np.r_[True, ~dup]) - 1
-        o2 = np.lexsort((z[order], gid))
+        o2 = np.lexsort((Y[order], X[order], z[order], gid))
         g2 = gid[o2]
         order = order[o2[np.r_[True, g2[1:] != g2[:-1]]]]
     return x[order], y[order], z[order]
 
 
-def thin_nearest_centre(x, y, z, size: float):
+def thin_nearest_centre(x, y, z, size: float, origin=(0.0, 0.0)):
     """At most one point per ``size`` square of the global grid: the one nearest its centre.
 
-    Deterministic and local (squares are aligned on multiples of ``size`` in local
-    coordinates, which are offsets from a tile corner, and exact ties go to the lowest z),
-    so chunked runs stay identical. One integer sort: square index in the high bits,
-    the squared distance to the centre (quantised to 2^-30 of the square) in the low bits.
+    Squares are floor(X / size) of the absolute coordinates and the distance is taken
+    from them too, so every chunk picks the same point; exact ties go to the lowest z, then
+    the lowest x, then y. One integer sort: square index in the high bits, the squared
+    distance to the centre (quantised to 2^-30 of the square) in the low bits.
     """
-    kx = np.floor(x / size).astype(np.int64)
-    ky = np.floor(y / size).astype(np.int64)
-    fx = x / size - kx - 0.5
-    fy = y / size - ky - 0.5
-    q = np.minimum((fx * fx + fy * fy) * (2.0 ** 30 / 0.5), 2.0 ** 30 - 1).astype(np.int64)
+    X, Y = _abs(x, origin[0]), _abs(y, origin[1])
+    kx = np.floor(X / size).astype(np.int64)
+    ky = np.floor(Y / size).astype(np.int64)
+    fx = X / size - kx - 0.5
+    fy = Y / size - ky - 0.5
+    q = np.clip((fx * fx + fy * fy) * (2.0 ** 30 / 0.5), 0, 2.0 ** 30 - 1).astype(np.int64)
     kx -= kx.min()
     ky -= ky.min()
     key = (kx * (int(ky.max()) + 1) + ky) << 30 | q
@@ -209,154 +240,204 @@ def thin_nearest_centre(x, y, z, size: float):
     first = np.r_[True, sq[1:] != sq[:-1]]
     tie = np.r_[k[1:] == k[:-1], False] & first  # the nearest point shares its distance with another
     if tie.any():
-        # resolve exact ties (duplicates in xy) by the lowest z: re-sort just those squares
+        # resolve exact ties by the lowest z, then x, then y: re-sort just those squares
         tied_sq = np.isin(sq, sq[tie])
         idx = np.nonzero(tied_sq)[0]
         sub = order[idx]
-        o2 = np.lexsort((z[sub], k[idx]))
+        o2 = np.lexsort((Y[sub], X[sub], z[sub], k[idx]))
         order[idx] = sub[o2]
     sel = order[first]
     return x[sel], y[sel], z[sel]
 
 
-def _hull_mask(win: "RasterWindow", hx: np.ndarray, hy: np.ndarray, rows: slice, cols: slice) -> np.ndarray:
-    """Cells (within rows × cols) whose centre lies inside the convex polygon (hx, hy)."""
-    from matplotlib.path import Path as MplPath
-
-    xs, ys = win.centres()
-    gx, gy = np.meshgrid(xs[cols], ys[rows])
-    poly = MplPath(np.column_stack([hx, hy]))
-    inside = poly.contains_points(np.column_stack([gx.ravel(), gy.ravel()]), radius=1e-9)
-    # points exactly on the hull are interpolated too (contains_points is strict)
-    return inside.reshape(gx.shape)
+# dtm_filled values
+INTERPOLATED, FILLED, NO_DATA = 0, 1, 255
 
 
 @dataclass
 class Dtm:
-    """A DTM raster, and where its values were filled rather than interpolated."""
+    """A DTM raster, and how each cell got its value (``flag``: 0 interpolated in the TIN,
+    1 filled from the nearest ground point, 255 NaN)."""
 
     z: np.ndarray
-    filled: np.ndarray  # bool: True where the value does not come from the TIN
+    flag: np.ndarray
+
+    @property
+    def filled(self) -> np.ndarray:
+        """True where the value does not come from the TIN (filled, or NaN)."""
+        return self.flag != INTERPOLATED
 
 
-def tin_surface(win: RasterWindow, x, y, z, max_edge: float | None = None, margin: float | None = None,
-                thin: float = 0.0) -> np.ndarray:
-    """Linear interpolation at cell centres in the Delaunay TIN of (x, y, z); NaN outside it.
+def dtm_reach(max_gap: float, max_fill: float, cell: float, thin: float) -> float:
+    """How far (m, in x and in y) the DTM at a cell depends on ground points."""
+    return max(max_gap, max_fill) + thin * cell + DEDUPE_TOL
 
-    With ``max_edge``, cells inside triangles having an edge longer than ``max_edge`` are
-    NaN too (lidR's ``tin(max_edge)``). With ``margin`` (metres), only the cells of the
-    tile plus that margin are interpolated; the others are NaN (the TIN itself is still
-    built from every point, so the interpolated cells are exact). With ``thin`` > 0 the TIN
-    keeps at most one point per square of ``thin × cell`` (the one nearest its centre).
+
+@numba.njit(cache=True, nogil=True)
+def _tin_cells(tri, px, py, pz, x0, y1, cell, r0, r1, c0, c1, gap2, edge2, out):
+    """Linear interpolation at the centres of cells [r0, r1) × [c0, c1) inside the kept
+    triangles (circumcircle diameter² <= gap2, longest edge² <= edge2) into ``out``
+    (NaN elsewhere). Every quantity is a difference of exactly represented coordinates,
+    so a centre on an edge is inside at least one of the two triangles."""
+    for t in range(tri.shape[0]):
+        a, b, c = tri[t, 0], tri[t, 1], tri[t, 2]
+        ax, ay, bx, by, cx, cy = px[a], py[a], px[b], py[b], px[c], py[c]
+        xmin = min(ax, min(bx, cx))
+        xmax = max(ax, max(bx, cx))
+        ymin = min(ay, min(by, cy))
+        ymax = max(ay, max(by, cy))
+        cc0 = max(int(math.ceil((xmin - x0) / cell - 0.5)), c0)
+        cc1 = min(int(math.floor((xmax - x0) / cell - 0.5)), c1 - 1)
+        rr0 = max(int(math.ceil((y1 - ymax) / cell - 0.5)), r0)
+        rr1 = min(int(math.floor((y1 - ymin) / cell - 0.5)), r1 - 1)
+        if cc0 > cc1 or rr0 > rr1:
+            continue
+        eab = (bx - ax) * (bx - ax) + (by - ay) * (by - ay)
+        ebc = (cx - bx) * (cx - bx) + (cy - by) * (cy - by)
+        eca = (ax - cx) * (ax - cx) + (ay - cy) * (ay - cy)
+        if max(eab, max(ebc, eca)) > edge2:
+            continue
+        area2 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)  # twice the signed area
+        if area2 == 0.0:
+            continue
+        # (2R)² = a²b²c² / (2·area)²
+        if eab * ebc * eca > gap2 * area2 * area2:
+            continue
+        sgn = 1.0 if area2 > 0 else -1.0
+        for r in range(rr0, rr1 + 1):
+            yc = y1 - (r + 0.5) * cell
+            for col in range(cc0, cc1 + 1):
+                if out[r, col] == out[r, col]:
+                    continue
+                xc = x0 + (col + 0.5) * cell
+                d1 = sgn * ((bx - xc) * (cy - yc) - (by - yc) * (cx - xc))
+                d2 = sgn * ((cx - xc) * (ay - yc) - (cy - yc) * (ax - xc))
+                d3 = sgn * ((ax - xc) * (by - yc) - (ay - yc) * (bx - xc))
+                if d1 < 0.0 or d2 < 0.0 or d3 < 0.0:
+                    continue
+                s = d1 + d2 + d3
+                out[r, col] = (d1 * pz[a] + d2 * pz[b] + d3 * pz[c]) / s
+
+
+@numba.njit(cache=True, nogil=True)
+def _nearest_fill(gx, gy, gz, ox, oy, cell, gc0, gr0, r0, r1, c0, c1, max_fill, z, flag):
+    """Cells [r0, r1) × [c0, c1) not yet set: the height of the nearest ground point within
+    ``max_fill`` (ties: the lowest, then the lowest x, then y), flagged 1; distances from
+    absolute coordinates (global cell index × cell against local + origin)."""
+    n = gx.shape[0]
+    if n == 0:
+        return
+    g = max(max_fill, 4.0 * cell)
+    xmin, ymin = gx.min(), gy.min()
+    nbx = int((gx.max() - xmin) / g) + 1
+    nby = int((gy.max() - ymin) / g) + 1
+    start = np.zeros(nbx * nby + 1, np.int64)
+    bid = np.empty(n, np.int64)
+    for i in range(n):
+        bid[i] = int((gx[i] - xmin) / g) + int((gy[i] - ymin) / g) * nbx
+        start[bid[i] + 1] += 1
+    for k in range(nbx * nby):
+        start[k + 1] += start[k]
+    pos = start[:-1].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[pos[bid[i]]] = i
+        pos[bid[i]] += 1
+    f2 = max_fill * max_fill
+    m = int(math.ceil(max_fill / g)) + 1
+    for r in range(r0, r1):
+        yc = (gr0 - r + 0.5) * cell  # absolute
+        ycl = yc - oy
+        for col in range(c0, c1):
+            if flag[r, col] != 255:
+                continue
+            xc = (gc0 + col + 0.5) * cell
+            bi = int(math.floor((xc - ox - xmin) / g))
+            bj = int(math.floor((ycl - ymin) / g))
+            best = -1
+            bd = np.inf
+            for jj in range(max(bj - m, 0), min(bj + m, nby - 1) + 1):
+                for ii in range(max(bi - m, 0), min(bi + m, nbx - 1) + 1):
+                    k = jj * nbx + ii
+                    for q in range(start[k], start[k + 1]):
+                        i = order[q]
+                        dx = xc - (gx[i] + ox)
+                        dy = yc - (gy[i] + oy)
+                        d2 = dx * dx + dy * dy
+                        if d2 > f2 or d2 > bd:
+                            continue
+                        if d2 == bd:  # exact tie: lowest z, then x, then y
+                            j = best
+                            if gz[i] > gz[j] or (gz[i] == gz[j] and (gx[i] > gx[j] or (gx[i] == gx[j] and gy[i] >= gy[j]))):
+                                continue
+                        bd = d2
+                        best = i
+            if best >= 0:
+                z[r, col] = gz[best]
+                flag[r, col] = 1
+
+
+def dtm(win: RasterWindow, x, y, z, *, max_gap: float = 50.0, max_edge: float | None = None,
+        max_fill: float = 10.0, fill: str = "nearest", margin: float | None = None, thin: float = 0.0) -> Dtm:
+    """Digital terrain model from ground points (local coordinates): linear TIN at cell centres.
+
+    A cell is interpolated (flag 0) inside a Delaunay triangle whose circumscribed circle
+    is at most ``max_gap`` m across (and, with ``max_edge``, whose edges are at most that
+    long). Other cells within ``max_fill`` m of a ground point take the nearest one's
+    height (flag 1) when ``fill == "nearest"``; the rest are NaN (flag 255). So the value
+    of a cell depends only on the ground points within :func:`dtm_reach` of it. With
+    ``margin`` (metres) only the cells of the tile plus that margin are computed; with
+    ``thin`` > 0 the TIN keeps at most one point per square of ``thin × cell`` (the one
+    nearest its centre).
     """
     import startinpy
 
     h, w = win.shape
     out = np.full((h, w), np.nan)
-    if len(x) < 3:
-        return out
-    if thin > 0:
-        x, y, z = thin_nearest_centre(x, y, z, thin * win.cell)
-    x, y, z = morton_dedupe(x, y, z)
-    if len(x) < 3:
-        return out
-    dt = startinpy.DT()
-    dt.insert(np.column_stack([x, y, z]), insertionstrategy="AsIs")
-    if dt.number_of_triangles() == 0:
-        del dt
-        return out
+    flag = np.full((h, w), NO_DATA, np.uint8)
     if margin is None:
-        rows, cols = slice(0, h), slice(0, w)
+        r0, r1, c0, c1 = 0, h, 0, w
     else:
-        m = int(np.ceil(margin / win.cell))
-        lo, hi = max(win.b - m, 0), min(win.b + win.n + m, h)
-        rows, cols = slice(lo, hi), slice(lo, min(win.b + win.n + m, w))
-    if dt.number_of_vertices() == len(x):
-        # vertex i of the DT is input point i - 1 (0 is the infinite vertex): no copy needed
-        px = np.r_[np.inf, x]
-        py = np.r_[np.inf, y]
-    else:  # startinpy snapped some points together: ask it
-        pts = np.asarray(dt.points)
-        px, py = pts[:, 0], pts[:, 1]
-    hull = np.asarray(dt.convex_hull(), dtype=np.int64)
-    inside = _hull_mask(win, px[hull], py[hull], rows, cols)
-    xs, ys = win.centres()
-    gx, gy = np.meshgrid(xs[cols], ys[rows])
-    sub = np.full(gx.shape, np.nan)
-    if inside.any():
-        loc = np.column_stack([gx[inside], gy[inside]])
-        sub[inside] = np.asarray(dt.interpolate({"method": "TIN"}, loc), np.float64)
-    out[rows, cols] = sub
-    if max_edge is not None:
-        tri = np.asarray(dt.triangles, dtype=np.int64)
-        pxy = np.column_stack([px, py])
-        a, b, c = pxy[tri[:, 0]], pxy[tri[:, 1]], pxy[tri[:, 2]]
-        longest = np.maximum.reduce([np.hypot(*(a - b).T), np.hypot(*(b - c).T), np.hypot(*(c - a).T)])
-        long_tri = longest > max_edge
-        if long_tri.any():
-            out[_rasterise_triangles(win, a[long_tri], b[long_tri], c[long_tri])] = np.nan
-    # startinpy's DT must be freed by the thread that made it: drop it now, even if a
-    # sampling profiler (Dask's) still holds this frame
-    del dt
-    return out
-
-
-def _rasterise_triangles(win: RasterWindow, a, b, c) -> np.ndarray:
-    """Mask of the cells whose centre lies inside any of the triangles (vectorised)."""
-    h, w = win.shape
-    mask = np.zeros(h * w, bool)
-    cell = win.cell
-    xmin = np.minimum.reduce([a[:, 0], b[:, 0], c[:, 0]])
-    xmax = np.maximum.reduce([a[:, 0], b[:, 0], c[:, 0]])
-    ymin = np.minimum.reduce([a[:, 1], b[:, 1], c[:, 1]])
-    ymax = np.maximum.reduce([a[:, 1], b[:, 1], c[:, 1]])
-    c0 = np.clip(np.ceil((xmin - win.x0) / cell - 0.5).astype(np.int64), 0, w)
-    c1 = np.clip(np.floor((xmax - win.x0) / cell - 0.5).astype(np.int64), -1, w - 1)
-    r0 = np.clip(np.ceil((win.y1 - ymax) / cell - 0.5).astype(np.int64), 0, h)
-    r1 = np.clip(np.floor((win.y1 - ymin) / cell - 0.5).astype(np.int64), -1, h - 1)
-    nc = np.maximum(c1 - c0 + 1, 0)
-    nr = np.maximum(r1 - r0 + 1, 0)
-    n = nc * nr
-    if n.sum() == 0:
-        return mask.reshape(h, w)
-    t = np.repeat(np.arange(len(a)), n)
-    k = np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)
-    col = c0[t] + k % nc[t]
-    row = r0[t] + k // nc[t]
-    px = win.x0 + (col + 0.5) * cell
-    py = win.y1 - (row + 0.5) * cell
-
-    def side(p, q):
-        return (q[t, 0] - p[t, 0]) * (py - p[t, 1]) - (q[t, 1] - p[t, 1]) * (px - p[t, 0])
-
-    s1, s2, s3 = side(a, b), side(b, c), side(c, a)
-    inside = ((s1 >= 0) & (s2 >= 0) & (s3 >= 0)) | ((s1 <= 0) & (s2 <= 0) & (s3 <= 0))
-    mask[row[inside] * w + col[inside]] = True
-    return mask.reshape(h, w)
-
-
-def fill_nearest(grid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Fill NaN cells with the value of the nearest valid cell; returns (grid, filled mask)."""
-    nan = np.isnan(grid)
-    if not nan.any() or nan.all():
-        return grid, nan
-    idx = ndimage.distance_transform_edt(nan, return_distances=False, return_indices=True)
-    return grid[tuple(idx)], nan
-
-
-def dtm(win: RasterWindow, x, y, z, *, max_edge: float | None = None, fill: str = "nearest",
-        margin: float | None = None, thin: float = 0.0) -> Dtm:
-    """Digital terrain model from ground points: linear TIN at cell centres.
-
-    Cells outside the triangulation (or in triangles longer than ``max_edge``) are filled
-    with the nearest interpolated value when ``fill == "nearest"`` and flagged in
-    :attr:`Dtm.filled`; with ``fill == "none"`` they stay NaN.
-    """
-    surf = tin_surface(win, x, y, z, max_edge=max_edge, margin=margin, thin=thin)
-    if fill == "nearest":
-        filled_z, filled = fill_nearest(surf)
-        return Dtm(filled_z, filled)
-    return Dtm(surf, np.isnan(surf))
+        m = int(np.ceil(margin / win.cell - 1e-9))
+        r0, r1 = max(win.b - m, 0), min(win.b + win.n + m, h)
+        c0, c1 = r0, min(win.b + win.n + m, w)
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    z = np.asarray(z, np.float64)
+    if len(x) == 0:
+        return Dtm(out, flag)
+    if thin > 0:
+        x, y, z = thin_nearest_centre(x, y, z, thin * win.cell, win.origin)
+    # only the ground points that can matter to the wanted cells (the TIN is the costliest step)
+    reach = max(max_gap, max_fill if fill == "nearest" else 0.0) + win.cell
+    lx0, lx1 = win.x0 + c0 * win.cell - reach, win.x0 + c1 * win.cell + reach
+    ly1, ly0 = win.y1 - r0 * win.cell + reach, win.y1 - r1 * win.cell - reach
+    keep = (x >= lx0) & (x <= lx1) & (y >= ly0) & (y <= ly1)
+    x, y, z = x[keep], y[keep], z[keep]
+    x, y, z = morton_dedupe(x, y, z, origin=win.origin)
+    if len(x) >= 3:
+        dt = startinpy.DT()
+        dt.insert(np.column_stack([x, y, z]), insertionstrategy="AsIs")
+        if dt.number_of_triangles() > 0:
+            if dt.number_of_vertices() == len(x):
+                # vertex i of the DT is input point i - 1 (0 is the infinite vertex)
+                px, py, pz = np.r_[0.0, x], np.r_[0.0, y], np.r_[0.0, z]
+            else:  # startinpy snapped some points together: ask it
+                pts = np.asarray(dt.points, np.float64)
+                px, py, pz = (np.ascontiguousarray(pts[:, k]) for k in range(3))
+            tri = np.ascontiguousarray(np.asarray(dt.triangles, dtype=np.int64))
+            e2 = np.inf if max_edge is None else float(max_edge) ** 2
+            _tin_cells(tri, px, py, pz, float(win.x0), float(win.y1), float(win.cell), r0, r1, c0, c1,
+                       float(max_gap) ** 2, e2, out)
+        # startinpy's DT must be freed by the thread that made it: drop it now, even if a
+        # sampling profiler (Dask's) still holds this frame
+        dt = None
+    flag[np.isfinite(out)] = INTERPOLATED
+    if fill == "nearest" and max_fill > 0:
+        gc0, gr0 = win.global_corner
+        _nearest_fill(x, y, z, float(win.origin[0]), float(win.origin[1]), float(win.cell), gc0, gr0,
+                      r0, r1, c0, c1, float(max_fill), out, flag)
+    return Dtm(out, flag)
 
 
 def chm(dsm_grid: np.ndarray, dtm_grid: np.ndarray) -> np.ndarray:

@@ -1,9 +1,9 @@
 """Raster helpers shared by the grid-based ground filters (SMRF, PMF).
 
 Everything here is *local*: the value of an output cell depends only on input cells
-within a stated number of cells, and grids are binned as ``floor(x / cell)`` in chunk-local
-coordinates, so a chunk whose buffer covers that reach computes exactly what a single
-large run computes (see :mod:`workers.chunk`). Empty cells are NaN and are ignored by
+within a stated number of cells, and grids are binned as ``floor(X / cell)`` of the
+absolute coordinates (chunk-local + origin), so a chunk whose buffer covers that reach
+computes exactly what a single large run computes, whatever its tile size. Empty cells are NaN and are ignored by
 the morphology (they neither erode nor dilate anything) instead of being inpainted first,
 which keeps the morphology exact and local.
 
@@ -33,8 +33,9 @@ SQRT2M1 = math.sqrt(2.0) - 1.0
 class CellGrid:
     """Point → cell binning of a point set at ``cell`` metres, globally aligned.
 
-    ``col0``/``row0`` are the global cell indices (floor(x / cell)) of column/row 0;
-    row index grows northwards (internal rasters, not the north-up output rasters).
+    ``col0``/``row0`` are the global cell indices (floor(X / cell), X = x + origin x) of
+    column/row 0; row index grows northwards (internal rasters, not the north-up output
+    rasters).
     """
 
     cell: float
@@ -45,11 +46,13 @@ class CellGrid:
     col: np.ndarray  # per point, int64
     row: np.ndarray
     flat: np.ndarray  # per point, row * ncols + col
+    origin: tuple[float, float] = (0.0, 0.0)
 
     @classmethod
-    def of(cls, x: np.ndarray, y: np.ndarray, cell: float, pad: int = 1) -> "CellGrid":
-        gx = np.floor(x / cell).astype(np.int64)
-        gy = np.floor(y / cell).astype(np.int64)
+    def of(cls, x: np.ndarray, y: np.ndarray, cell: float, pad: int = 1, origin=(0.0, 0.0)) -> "CellGrid":
+        ox, oy = float(origin[0]), float(origin[1])
+        gx = np.floor((np.asarray(x, np.float64) + ox) / cell).astype(np.int64)
+        gy = np.floor((np.asarray(y, np.float64) + oy) / cell).astype(np.int64)
         if len(x):
             c0, r0 = int(gx.min()) - pad, int(gy.min()) - pad
             nc, nr = int(gx.max()) - c0 + 1 + pad, int(gy.max()) - r0 + 1 + pad
@@ -58,7 +61,7 @@ class CellGrid:
             nc = nr = 1
         col = gx - c0
         row = gy - r0
-        return cls(cell, c0, r0, nr, nc, col, row, row * nc + col)
+        return cls(cell, c0, r0, nr, nc, col, row, row * nc + col, (ox, oy))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -91,17 +94,18 @@ class CellGrid:
         """Bilinear interpolation between cell centres; NaN cells are left out and the
         remaining weights renormalised (NaN only if all four are NaN)."""
         return _bilinear(np.ascontiguousarray(grid, np.float64), np.asarray(x, np.float64),
-                         np.asarray(y, np.float64), self.cell, float(self.col0), float(self.row0))
+                         np.asarray(y, np.float64), self.cell, float(self.col0), float(self.row0),
+                         self.origin[0], self.origin[1])
 
 
 @numba.njit(cache=True, nogil=True)
-def _bilinear(grid, x, y, cell, col0, row0):
+def _bilinear(grid, x, y, cell, col0, row0, ox, oy):
     nr, nc = grid.shape
     n = x.shape[0]
     out = np.empty(n)
     for k in range(n):
-        fx = x[k] / cell - 0.5 - col0
-        fy = y[k] / cell - 0.5 - row0
+        fx = (x[k] + ox) / cell - 0.5 - col0  # from absolute coordinates: the same in every chunk
+        fy = (y[k] + oy) / cell - 0.5 - row0
         j = int(np.floor(fx))
         i = int(np.floor(fy))
         tx = fx - j

@@ -176,10 +176,10 @@ def _simulate(hv, start, iterations, accel, move, smooth, smooth_thr, smooth_ste
     return pos
 
 
-def _cloth(x, y, z, cand, p: CsfParams):
+def _cloth(x, y, z, cand, p: CsfParams, origin=(0.0, 0.0)):
     """(grid, cloth height in *original* z) for the seam-free engine."""
     res = p.cloth_resolution
-    grid = CellGrid.of(x, y, res, pad=2)
+    grid = CellGrid.of(x, y, res, pad=2, origin=origin)
     zmin = grid.reduce_min(z, cand)
     reach = max(1, math.ceil(p.start_radius / res))
     zfill = fill_planar(zmin, reach)
@@ -244,7 +244,7 @@ def _reference(x, y, z, cand, p: CsfParams) -> np.ndarray:
 @register("csf", CsfParams, description="Cloth Simulation Filter: a cloth dropped on the inverted cloud",
           reference="Zhang et al. 2016, Remote Sens. 8(6):501", presets=PRESETS)
 def csf(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: CsfParams | None = None, *,
-        return_number=None, number_of_returns=None, **_ignored) -> np.ndarray:
+        return_number=None, number_of_returns=None, origin=(0.0, 0.0), **_ignored) -> np.ndarray:
     """Boolean ground mask of the points (float64 local coordinates)."""
     from .smrf import candidates
 
@@ -255,7 +255,7 @@ def csf(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: CsfParams | None = 
         return np.zeros(n, bool)
     if params.engine == "reference":
         return _reference(x, y, z, cand, params)
-    grid, cloth = _cloth(x, y, z, cand, params)
+    grid, cloth = _cloth(x, y, z, cand, params, origin)
     cz = grid.bilinear(cloth, x, y)
     with np.errstate(invalid="ignore"):
         return cand & (np.abs(z - cz) < params.class_threshold)

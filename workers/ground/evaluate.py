@@ -82,7 +82,7 @@ def run_ground(x, y, z, method: str, params, *, noise_params=None, classificatio
     if noise_params is not None and getattr(noise_params, "enabled", True):
         from pointmill.workers.noise import classify_noise
 
-        noise = classify_noise(lx, ly, z, noise_params)
+        noise = classify_noise(lx, ly, z, noise_params, origin=(ox, oy))
     keep = ~noise
     kw = {}
     for name, arr in (("classification", classification), ("return_number", return_number),
@@ -91,7 +91,7 @@ def run_ground(x, y, z, method: str, params, *, noise_params=None, classificatio
             kw[name] = np.asarray(arr)[keep]
     ground = np.zeros(n, bool)
     if keep.any():
-        ground[keep] = classify_ground(lx[keep], ly[keep], z[keep], method, params, **kw)
+        ground[keep] = classify_ground(lx[keep], ly[keep], z[keep], method, params, origin=(ox, oy), **kw)
     return GroundRun(ground, noise, time.perf_counter() - t0)
 
 
@@ -116,7 +116,8 @@ def _unit_factors(crs) -> tuple[float, float]:
 
 
 def _read_metric(las):
-    """Local metric coordinates of a laspy file: (x, y, z) in metres from a floor-aligned origin."""
+    """Local metric coordinates of a laspy file: (x, y, z) in metres from a floor-aligned
+    origin, and that origin (metres)."""
     try:
         crs = las.header.parse_crs()
     except Exception:  # unparsable CRS VLRs: treat the coordinates as metres
@@ -125,7 +126,7 @@ def _read_metric(las):
     x = np.asarray(las.x, np.float64)
     y = np.asarray(las.y, np.float64)
     ox, oy = local_origin(x, y)
-    return (x - ox) * fh, (y - oy) * fh, np.asarray(las.z, np.float64) * fv
+    return (x - ox) * fh, (y - oy) * fh, np.asarray(las.z, np.float64) * fv, (ox * fh, oy * fh)
 
 
 def _withheld(las) -> np.ndarray:
@@ -139,7 +140,7 @@ def _filter_file(las, method: str, params, noise_params):
     """(ground, noise, excluded, seconds) for every point of an open laspy file."""
     from .registry import classify_ground
 
-    x, y, z = _read_metric(las)
+    x, y, z, origin = _read_metric(las)
     cls = np.asarray(las.classification)
     excluded = np.isin(cls, NOISE_CLASSES) | _withheld(las)
     n = len(x)
@@ -153,12 +154,12 @@ def _filter_file(las, method: str, params, noise_params):
         if noise_params is not None and noise_params.enabled:
             from pointmill.workers.noise import classify_noise
 
-            nz = classify_noise(lx, ly, lz, noise_params)
+            nz = classify_noise(lx, ly, lz, noise_params, origin=origin)
         keep = np.nonzero(~nz)[0]
         noise[idx[nz]] = True
         if len(keep):
             sel = idx[keep]
-            g = classify_ground(x[sel], y[sel], z[sel], method, params, classification=cls[sel],
+            g = classify_ground(x[sel], y[sel], z[sel], method, params, classification=cls[sel], origin=origin,
                                 return_number=np.asarray(las.return_number)[sel],
                                 number_of_returns=np.asarray(las.number_of_returns)[sel])
             ground[sel[g]] = True

@@ -1,7 +1,7 @@
 """PMF: the progressive morphological filter (Zhang, Chen, Whitman, Shan, Yan & Zhang 2003).
 
 1. Minimum surface of the candidate points (last/only returns) on ``cell`` m cells,
-   binned as floor(x / cell) (globally aligned).
+   binned as floor(X / cell) of the absolute coordinates (globally aligned).
 2. Windows grow exponentially, w_k = 2·b^k + 1 cells (b = 2: 3, 5, 9, 17, 33 …) up to
    ``max_window_size`` m, or linearly (w_k = 2k + 1) when ``exponential`` is false.
 3. Height thresholds depend on the slope: dh_0 = ``initial_distance``,
@@ -83,14 +83,14 @@ def _opening(surface: np.ndarray, r: int) -> np.ndarray:
 @register("pmf", PmfParams, description="Progressive Morphological Filter: openings with growing windows",
           reference="Zhang et al. 2003, IEEE Trans. Geosci. Remote Sens. 41(4):872-882", presets=PRESETS)
 def pmf(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PmfParams | None = None, *,
-        return_number=None, number_of_returns=None, **_ignored) -> np.ndarray:
+        return_number=None, number_of_returns=None, origin=(0.0, 0.0), **_ignored) -> np.ndarray:
     """Boolean ground mask of the points (float64 local coordinates)."""
     params = params or PmfParams()
     n = len(x)
     cand = candidates(n, return_number, number_of_returns, params.last_returns_only)
     if not cand.any():  # also when there are no points at all
         return np.zeros(n, bool)
-    grid = CellGrid.of(x, y, params.cell)
+    grid = CellGrid.of(x, y, params.cell, origin=origin)
     surface = grid.reduce_min(z, cand)
     ground = cand.copy()
     for w, dh in zip(params.windows(), params.thresholds()):

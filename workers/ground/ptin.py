@@ -1,7 +1,7 @@
 """PTIN: progressive TIN densification (Axelsson 2000).
 
-1. Seeds: the lowest candidate point of each ``seed_cell`` cell (floor(x / seed_cell),
-   globally aligned). Axelsson makes the cells larger than the largest building so that
+1. Seeds: the lowest candidate point of each ``seed_cell`` cell (floor(X / seed_cell) of
+   the absolute coordinates; ties: the lowest x, then y). Axelsson makes the cells larger than the largest building so that
    each holds some ground; here the cells are small (steep terrain needs dense seeds) and
    seeds on objects narrower than ``max_building_size`` are dropped instead: those more
    than ``seed_height`` above the opening of the seed surface (octagon of radius
@@ -176,13 +176,18 @@ def _bucket_triangles(tri, px, py, x0, y0, g, nx, ny):
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _find(x, y, tri, px, py, counts, ids, x0, y0, g, nx, ny):
-    """(the first bucketed triangle holding (x, y), edges included, or −1; the smallest
-    barycentric coordinate of (x, y) in it)."""
+    """(the bucketed triangle holding (x, y), edges included, or −1; the smallest
+    barycentric coordinate of (x, y) in it). A point on an edge or vertex of several
+    gets the one whose centroid is lowest in x, then y: the same in every chunk."""
     i = int((x - x0) / g)
     j = int((y - y0) / g)
     if i < 0 or j < 0 or i >= nx or j >= ny:
         return -1, 0.0
     c = j * nx + i
+    best = -1
+    blmin = 0.0
+    bcx = np.inf
+    bcy = np.inf
     for k in range(counts[c], counts[c + 1]):
         t = ids[k]
         a, b, cc = tri[t, 0], tri[t, 1], tri[t, 2]
@@ -198,8 +203,14 @@ def _find(x, y, tri, px, py, counts, ids, x0, y0, g, nx, ny):
         eps = -1e-12
         if l1 < eps or l2 < eps or l3 < eps:
             continue
-        return t, min(l1, min(l2, l3))
-    return -1, 0.0
+        lmin = min(l1, min(l2, l3))
+        if lmin >= 1e-9:
+            return t, lmin  # strictly inside: the only one
+        gx = ax + bx + cx
+        gy = ay + by + cy
+        if gx < bcx or (gx == bcx and gy < bcy):
+            best, blmin, bcx, bcy = t, lmin, gx, gy
+    return best, blmin
 
 
 @numba.njit(cache=True, nogil=True)
@@ -253,7 +264,10 @@ def _update(qx, qy, qz, alive, fv, dist, ang, open_, out, redo, tri, px, py, pz,
         e2 = (cx - ax) ** 2 + (cy - ay) ** 2
         e3 = (cx - bx) ** 2 + (cy - by) ** 2
         emax = max(e1, max(e2, e3))
-        if emax > max_edge2:  # a long facet (the convex hull's slivers): treated as outside
+        det = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+        if emax > max_edge2 or e1 * e2 * e3 > max_edge2 * det * det:
+            # a long facet, or one whose circumcircle (diameter² = e1·e2·e3 / det²) is wider than
+            # max_edge (the convex hull's slivers, which depend on far-away points): treated as outside
             out[q] = True
             nout += 1
             continue
@@ -316,7 +330,8 @@ def _point_grid(gx, gy, x0, y0, h, nx, ny):
 @numba.njit(cache=True, nogil=True)
 def _nearest_test(sel, qx, qy, qz, gx, gy, gz, gid, counts, order, x0, y0, h, nx, ny, dist, ang, open_):
     """Test the candidates ``sel`` against their nearest ground point in 2D (ties: the
-    lowest point id): distance = |dz|, angle = arcsin(|dz| / 3D distance)."""
+    lowest, then the lowest x, then y: no chunk sees them differently): distance = |dz|,
+    angle = arcsin(|dz| / 3D distance)."""
     for s in range(sel.shape[0]):
         q = sel[s]
         x, y = qx[q], qy[q]
@@ -338,13 +353,14 @@ def _nearest_test(sel, qx, qy, qz, gx, gy, gz, gid, counts, order, x0, y0, h, nx
                             dx = gx[o] - x
                             dy = gy[o] - y
                             d2 = dx * dx + dy * dy
-                            if d2 < best or (d2 == best and gid[o] < gid[bk]):
+                            if d2 < best or (d2 == best and (gz[o] < gz[bk] or (gz[o] == gz[bk] and (
+                                    gx[o] < gx[bk] or (gx[o] == gx[bk] and gy[o] < gy[bk]))))):
                                 best = d2
                                 bk = o
                         i += 1
                     else:
                         i = ci + r  # jump to the ring's right side
-            if bk >= 0 and best <= (r * h) * (r * h):
+            if bk >= 0 and best < (r * h) * (r * h):  # strictly: an equally near point may lie further out
                 break
             if ci - r <= 0 and cj - r <= 0 and ci + r >= nx - 1 and cj + r >= ny - 1:
                 break  # the whole grid is searched
@@ -398,12 +414,13 @@ def _new_xy(idx, x, y, xb, yb, table):
 
 
 @numba.njit(cache=True, nogil=True)
-def _lowest_per_cell(key, z, ncell):
-    """Position of the lowest point of each occupied cell (ties: the first), by cell."""
+def _lowest_per_cell(key, z, x, y, ncell):
+    """Position of the lowest point of each occupied cell (ties: the lowest x, then y), by cell."""
     best = np.full(ncell, -1, np.int64)
     for k in range(key.shape[0]):
         c = key[k]
-        if best[c] < 0 or z[k] < z[best[c]]:
+        b = best[c]
+        if b < 0 or z[k] < z[b] or (z[k] == z[b] and (x[k] < x[b] or (x[k] == x[b] and y[k] < y[b]))):
             best[c] = k
     m = 0
     for c in range(ncell):
@@ -413,10 +430,11 @@ def _lowest_per_cell(key, z, ncell):
     return best[:m].copy()
 
 
-def _sorted(idx, x, y, cell=8.0):
+def _sorted(idx, x, y, z, oy=0.0, cell=8.0):
     """Indices ordered along rows of cells, so insertion into the TIN walks short distances
-    (by row, then x: the same as by row, column, x; ties keep their order)."""
-    return idx[np.lexsort((x[idx], np.floor(y[idx] / cell)))]
+    (by row of the global grid, then x, y, z: the same relative order in every chunk, so that
+    duplicates and co-circular points are resolved alike)."""
+    return idx[np.lexsort((z[idx], y[idx], x[idx], np.floor((y[idx] + oy) / cell)))]
 
 
 class _Tin:
@@ -464,7 +482,7 @@ class _Tin:
 @register("ptin", PtinParams, description="progressive TIN densification from the lowest points",
           reference="Axelsson 2000, Int. Arch. Photogramm. Remote Sens. 33(B4):110-117", presets=PRESETS)
 def ptin(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PtinParams | None = None, *,
-         return_number=None, number_of_returns=None, **_ignored) -> np.ndarray:
+         return_number=None, number_of_returns=None, origin=(0.0, 0.0), **_ignored) -> np.ndarray:
     """Boolean ground mask of the points (float64 local coordinates)."""
     from .smrf import candidates
 
@@ -481,15 +499,16 @@ def ptin(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PtinParams | None 
     if len(ci) < 3:
         return ground
     # seeds: lowest candidate per seed cell
-    gx = np.floor(x[ci] / p.seed_cell).astype(np.int64)
-    gy = np.floor(y[ci] / p.seed_cell).astype(np.int64)
+    ox, oy = float(origin[0]), float(origin[1])
+    gx = np.floor((x[ci] + ox) / p.seed_cell).astype(np.int64)
+    gy = np.floor((y[ci] + oy) / p.seed_cell).astype(np.int64)
     ncol = int(gx.max() - gx.min()) + 1
     ncell = (int(gy.max() - gy.min()) + 1) * ncol
     key = (gy - gy.min()) * ncol + (gx - gx.min())
     if ncell <= 4 * len(ci) + 1_000_000:
-        seeds = ci[_lowest_per_cell(key, z[ci], ncell)]
+        seeds = ci[_lowest_per_cell(key, z[ci], x[ci], y[ci], ncell)]
     else:  # very sparse: sort instead of a dense cell array
-        order = np.lexsort((z[ci], key))
+        order = np.lexsort((y[ci], x[ci], z[ci], key))
         first = np.ones(len(order), bool)
         first[1:] = key[order][1:] != key[order][:-1]
         seeds = ci[order[first]]
@@ -498,7 +517,7 @@ def ptin(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PtinParams | None 
         from ._raster import CellGrid
         from .pmf import _opening
 
-        sg = CellGrid.of(x[seeds], y[seeds], p.seed_cell)
+        sg = CellGrid.of(x[seeds], y[seeds], p.seed_cell, origin=(ox, oy))
         surf = sg.reduce_min(z[seeds])
         o = _opening(surf, r)
         with np.errstate(invalid="ignore"):
@@ -507,7 +526,7 @@ def ptin(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PtinParams | None 
     todo = ci[~ground[ci]]
     nq = len(todo)
     tin = _Tin(x, y, z, len(seeds) + nq)
-    tin.insert(_sorted(seeds, x, y, p.seed_cell))
+    tin.insert(_sorted(seeds, x, y, z, oy, p.seed_cell))
     qx, qy, qz = x[todo], y[todo], z[todo]
     # per live candidate: facet, verdict (see _update)
     alive = np.ones(nq, bool)
@@ -549,7 +568,7 @@ def ptin(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PtinParams | None 
         ground[new] = True
         n_live -= len(acc)
         gpts.append(new)
-        tin.insert(_sorted(new, x, y))
+        tin.insert(_sorted(new, x, y, z, oy))
     if p.final_distance > 0 and n_live:
         if tin.nv != nv_seen and tin.nv >= 3:
             refresh(0.0)

@@ -1,9 +1,10 @@
 """Registry of ground filters: name → parameter model, presets, function.
 
 Each filter module registers itself with :func:`register`. A filter is a pure function
-``func(x, y, z, params, *, return_number=None, number_of_returns=None) -> bool mask``
-over float64 local coordinates (see :mod:`workers.chunk` for why rasters binned as
-``floor(x / cell)`` are globally aligned). Parameters are pydantic models that forbid
+``func(x, y, z, params, *, return_number=None, number_of_returns=None, origin=(0, 0)) ->
+bool mask`` over float64 local coordinates; ``origin`` is the absolute position of local
+(0, 0), and every cell a filter bins points into is ``floor((x + origin) / cell)``, an
+integer of the global grid that no chunk sees differently. Parameters are pydantic models that forbid
 unknown keys, so a job naming a bad option fails at submission with the option named.
 """
 from __future__ import annotations
@@ -23,10 +24,10 @@ class GroundParams(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     def neighbourhood(self) -> float:
-        """Radius in metres beyond which a point cannot influence another's class.
+        """Distance in metres (in x and in y) beyond which a point cannot influence another's class.
 
-        The chunk buffer is at least this wide, which is what keeps a run in many chunks
-        identical to a run in one.
+        The chunk buffer covers this (after the noise stage's reach, before the DTM's), which
+        is what keeps a run in many chunks identical to a run in one.
         """
         raise NotImplementedError
 

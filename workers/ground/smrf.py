@@ -1,7 +1,7 @@
 """SMRF: the Simple Morphological Filter (Pingel, Clarke & McBride 2013).
 
-1. Minimum surface: the lowest candidate point per ``cell`` (binned as floor(x / cell) in
-   local coordinates, hence globally aligned). Candidates are last/only returns when
+1. Minimum surface: the lowest candidate point per ``cell`` (binned as floor(X / cell) of
+   the absolute coordinates, hence the same cells in every chunk). Candidates are last/only returns when
    return numbers are given (as PDAL's ``returns="last,only"``).
 2. Low outliers: cells more than ``5·cell`` m below the closing of the surface with a
    radius-1 element are dropped (Pingel's ``progressiveFilter(-ZImin, s=5, w=1)``).
@@ -77,9 +77,9 @@ def candidates(n: int, return_number=None, number_of_returns=None, last_only: bo
     return (rn >= nr) | (nr == 0) | (rn == 0)
 
 
-def smrf_surface(x, y, z, params: SmrfParams, cand: np.ndarray):
+def smrf_surface(x, y, z, params: SmrfParams, cand: np.ndarray, origin=(0.0, 0.0)):
     """(grid, provisional DEM, its slope) of SMRF; exposed for the DTM and for tests."""
-    grid = CellGrid.of(x, y, params.cell)
+    grid = CellGrid.of(x, y, params.cell, origin=origin)
     zmin = grid.reduce_min(z, cand)
     with np.errstate(invalid="ignore"):
         low = (close_radius1(zmin) - zmin) > params.low_outlier_threshold * params.cell
@@ -96,14 +96,15 @@ def smrf_surface(x, y, z, params: SmrfParams, cand: np.ndarray):
 @register("smrf", SmrfParams, description="Simple Morphological Filter: progressive opening of a minimum surface",
           reference="Pingel, Clarke & McBride 2013, ISPRS J. Photogramm. Remote Sens. 77:21-30", presets=PRESETS)
 def smrf(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: SmrfParams | None = None, *,
-         return_number=None, number_of_returns=None, **_ignored) -> np.ndarray:
-    """Boolean ground mask of the points (float64 local coordinates)."""
+         return_number=None, number_of_returns=None, origin=(0.0, 0.0), **_ignored) -> np.ndarray:
+    """Boolean ground mask of the points (float64 local coordinates; ``origin``: the absolute
+    position of local (0, 0), which places the cells)."""
     params = params or SmrfParams()
     n = len(x)
     cand = candidates(n, return_number, number_of_returns, params.last_returns_only)
     if not cand.any():  # also when there are no points at all
         return np.zeros(n, bool)
-    grid, zpro, slope = smrf_surface(x, y, z, params, cand)
+    grid, zpro, slope = smrf_surface(x, y, z, params, cand, origin)
     ze = grid.bilinear(zpro, x, y)
     thr = params.threshold + params.scalar * grid.at_points(slope)
     with np.errstate(invalid="ignore"):
