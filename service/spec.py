@@ -261,11 +261,13 @@ class JobSpec(_Strict):
         classes, the morphology stage the DTM; so the chunk must hold the noise stage's
         reach beyond the ground filter's, and so on.
         """
+        from pointmill.workers.raster import dsm_reach
+
         want_dtm = bool({"dtm", "chm", "morphology"} & set(self.products))
         out = {
             "noise": self.noise_params().neighbourhood(),
             "ground": self.ground.params().neighbourhood(),
-            "dsm": (self.dsm.fill_holes + 2) * self.cell,
+            "dsm": dsm_reach(self.dsm.fill_holes, self.cell),
             "dtm": self.dtm.reach(self.cell) if want_dtm else 0.0,
         }
         if "morphology" in self.products:

@@ -23,10 +23,10 @@ def _scene(kind, size=200.0, density=4.0, seed=3):
 def _classify(pts, method, params, mask=None, origin=ORIGIN, noise=None):
     m = np.ones(len(pts["x"]), bool) if mask is None else mask
     x, y, z = pts["x"][m] - origin[0], pts["y"][m] - origin[1], pts["z"][m]
-    noise = classify_noise(x, y, z, NoiseParams() if noise is None else noise)
+    noise = classify_noise(x, y, z, NoiseParams() if noise is None else noise, origin=origin)
     keep = ~noise
     g = np.zeros(len(x), bool)
-    g[keep] = classify_ground(x[keep], y[keep], z[keep], method, params,
+    g[keep] = classify_ground(x[keep], y[keep], z[keep], method, params, origin=origin,
                               return_number=pts["return_number"][m][keep],
                               number_of_returns=pts["number_of_returns"][m][keep],
                               classification=pts["classification"][m][keep])

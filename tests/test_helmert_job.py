@@ -30,7 +30,8 @@ def test_helmert_from_job_spec_moves_points_as_proj_does(tmp_path):
     h = {"source": "EPSG:25833", "tx": 5.0, "ty": -3.0, "tz": 2.0, "rx": 0.1, "ry": 0.0, "rz": -0.2, "s": 1.5,
          "convention": "position_vector"}
     base = {"catalog": str(tmp_path / "c.sqlite"), "crs": "EPSG:25832", "tile": 100.0, "cell": 1.0,
-            "area": [500000.0, 5700000.0, 500100.0, 5700100.0], "buffer": 20.0}
+            "area": [500000.0, 5700000.0, 500100.0, 5700100.0], "buffer": 20.0,
+            "allow_seams": True}
     plain = prepare_job(JobSpec.parse({**base, "output": str(tmp_path / "a.zarr")}), create_output=False)
     user = prepare_job(JobSpec.parse({**base, "output": str(tmp_path / "b.zarr"), "helmert": [h]}),
                        create_output=False)

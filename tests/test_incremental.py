@@ -28,7 +28,8 @@ LAYERS = ("dsm", "dtm", "chm", "dtm_filled")
 
 def _spec(db, out, area, **kw) -> JobSpec:
     return JobSpec.parse({"catalog": str(db), "output": str(out), "crs": "EPSG:25832", "area": list(area),
-                          "tile": TILE, "cell": 1.0, "buffer": BUFFER, **kw})
+                          "tile": TILE, "cell": 1.0, "buffer": BUFFER,
+                          "allow_seams": True, **kw})
 
 
 def _subset(pts: dict, m: np.ndarray) -> dict:
@@ -83,7 +84,7 @@ def _plan_keys(capsys, job_toml, since) -> list[str]:
 
 def _job_toml(path, spec: JobSpec):
     d = spec.model_dump(mode="json", exclude_none=True)
-    keep = ("catalog", "output", "crs", "area", "tile", "cell", "buffer")
+    keep = ("catalog", "output", "crs", "area", "tile", "cell", "buffer", "allow_seams")
     path.write_text("".join(f"{k} = {json.dumps(d[k])}\n" for k in keep))
     return path
 
@@ -225,7 +226,8 @@ def test_incremental_keeps_the_mosaic_layout_and_options(tmp_path):
     assert [f for f, _ in e.value.errors] == ["buffer"]
     # without an explicit area the catalogue's extent may have grown: the mosaic's layout is kept
     spec = JobSpec.parse({"catalog": str(db), "output": str(out), "crs": "EPSG:25832", "tile": TILE, "cell": 1.0,
-                          "buffer": BUFFER, "mode": "incremental", "changed_since": 0})
+                          "buffer": BUFFER, "allow_seams": True,
+                          "mode": "incremental", "changed_since": 0})
     p = prepare_job(spec, create_output=False)
     assert (p.layout.ti0, p.layout.tj0, p.layout.ti1, p.layout.tj1) == (9996, 113999, 9997, 113999)
     assert {t.key for t in p.tasks()} == {"t_9996_113999", "t_9997_113999"}

@@ -14,8 +14,29 @@ def win():
 
 def test_window_geometry(win):
     assert win.shape == (30, 30) and win.tile_slice == (slice(5, 25), slice(5, 25))
-    r, c, inside = win.cell_index(np.array([-5.0, 0.0, 19.99, 25.0]), np.array([25.0, 0.0, 19.99, -5.0]))
-    assert list(r) == [0, 25, 5, 30] and list(c) == [0, 5, 24, 30] and list(inside) == [True, True, True, False]
+    # cells are half-open in x and in y, like tiles: [x0, x0 + cell) × [y0, y0 + cell)
+    r, c, inside = win.cell_index(np.array([-5.0, 0.0, 19.99, 25.0, 0.0]), np.array([24.99, 0.0, 19.99, -5.0, 25.0]))
+    assert list(r) == [0, 24, 5, 29, -1] and list(c) == [0, 5, 24, 30, 5]
+    assert list(inside) == [True, True, True, False, False]
+    assert list(win.flat_index(np.array([-5.0, 0.0, 0.0]), np.array([24.99, 0.0, 25.0]))) == [0, 24 * 30 + 5, -1]
+
+
+def test_cells_come_from_absolute_coordinates():
+    """The same absolute point falls in the same global cell from any chunk, also for cells
+    that are not powers of two and origins that are not multiples of them in floats."""
+    rng = np.random.default_rng(0)
+    cell = 0.3
+    X = 770000.0 + np.round(rng.uniform(0, 300, 20000), 2)
+    X[:50] = 770000.0 + 0.3 * np.arange(50)  # on cell edges
+    Y = 6277000.0 + np.round(rng.uniform(0, 300, 20000), 2)
+    cols = []
+    for ox in (770000.0, 770075.0, 770150.0, 770225.0):
+        w = raster.RasterWindow(tile=75.0, cell=cell, buffer=300.0, origin=(ox, 6277000.0))
+        _, col, _ = w.cell_index(X - ox, Y - 6277000.0)
+        cols.append(col + w.global_corner[0])
+    for c in cols[1:]:
+        np.testing.assert_array_equal(c, cols[0])
+    np.testing.assert_array_equal(cols[0], np.floor(X / cell).astype(np.int64))
 
 
 def test_dsm_is_the_highest_point_and_fills_small_holes_only(win):

@@ -43,7 +43,8 @@ def free_port() -> int:
 
 def job_spec(catalog, output, **kw) -> dict:
     d = {"catalog": str(catalog), "output": str(output), "crs": "EPSG:25832", "area": AREA, "tile": 20.0,
-         "cell": 1.0, "buffer": 10.0}
+         "cell": 1.0, "buffer": 10.0,
+         "allow_seams": True}
     d.update(kw)
     return d
 

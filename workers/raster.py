@@ -124,11 +124,10 @@ def fill_small_holes(grid: np.ndarray, max_width: int) -> np.ndarray:
     """Fill NaN holes no wider than ``max_width`` cells with the mean of their valid neighbours.
 
     Runs ceil(max_width / 2) passes of an 8-neighbour mean, each filling only cells that
-    touch a valid one, then puts back NaN in the wide parts of holes: the cells covered by
-    a disk of radius ρ = max_width / 2 + 0.5 cells holding no valid cell (a morphological
-    opening of the NaN mask, as two exact distance transforms). Local: a cell's value
-    depends only on cells within 2ρ + 1 of it (a hole's connectivity, which can run
-    anywhere, plays no part).
+    touch a valid one, then puts back NaN in the wide parts of holes: every cell covered
+    by a square of (max_width + 1)² cells holding no valid cell (a morphological opening
+    of the NaN mask). Local: a cell's value depends only on cells within
+    :func:`dsm_reach` of it (a hole's connectivity, which can run anywhere, plays no part).
     """
     if max_width <= 0:
         return grid
@@ -136,8 +135,6 @@ def fill_small_holes(grid: np.ndarray, max_width: int) -> np.ndarray:
     nan = np.isnan(out)
     if not nan.any() or nan.all():
         return out
-    rho = max_width / 2.0 + 0.5
-    wide_core = ndimage.distance_transform_edt(nan) > rho  # the centres of data-free disks of radius rho
     k = np.ones((3, 3))
     passes = int(np.ceil(max_width / 2.0))
     for _ in range(passes):
@@ -149,10 +146,14 @@ def fill_small_holes(grid: np.ndarray, max_width: int) -> np.ndarray:
         c = ndimage.convolve((~nan).astype(np.float64), k, mode="constant", cval=0.0)
         fill = nan & (c > 0)
         out[fill] = s[fill] / c[fill]
-    if wide_core.any():
-        wide = ndimage.distance_transform_edt(~wide_core) <= rho  # …and every cell those disks cover
-        out[wide & np.isnan(grid)] = np.nan
+    wide = ndimage.binary_opening(np.isnan(grid), structure=np.ones((max_width + 1, max_width + 1), bool))
+    out[wide] = np.nan
     return out
+
+
+def dsm_reach(fill_holes: int, cell: float) -> float:
+    """How far (m) a DSM cell depends on points: the opening's two passes and the cell itself."""
+    return (2 * fill_holes + 2) * cell if fill_holes > 0 else cell
 
 
 def dsm(win: RasterWindow, x, y, z, fill_holes: int = 3) -> np.ndarray:

@@ -302,13 +302,16 @@ def close_radius1(surface: np.ndarray) -> np.ndarray:
 
 # -- local inpainting ------------------------------------------------------------------
 
+Z_QUANTUM = 2.0 ** -16  # m: heights enter the plane fits as integers of this
+
+
 def fill_planar(surface: np.ndarray, max_half: int, min_cells: int = 4, block: int = 128) -> np.ndarray:
     """Fill NaN cells with a local plane fitted to the valid cells around them.
 
-    The grid is filled in blocks of ``block`` cells (plus a ``max_half`` margin): each
-    cell's value depends only on its own neighbourhood either way, and small blocks keep
-    the summed-area tables' magnitudes small, so that rounding (hence the difference
-    between two chunkings of the same area) stays near 1e-10 m instead of 1e-5 m.
+    The grid is filled in blocks of ``block`` cells (plus a ``max_half`` margin), which
+    keeps the integer summed-area tables small. The moments are exact integers (heights
+    quantised to :data:`Z_QUANTUM`) taken about the cell being filled, so a cell's value
+    is the same bit for bit however the grid is cut: the same in every chunk.
     """
     nr, nc = surface.shape
     if nr <= block and nc <= block:
@@ -334,25 +337,22 @@ def _fill_planar(surface: np.ndarray, max_half: int, min_cells: int = 4) -> np.n
     ``max_half``, every still-empty cell gets the value at its centre of the
     least-squares plane through the valid cells in its (2h+1)² box, once that box holds
     at least ``min_cells`` valid cells spread in both directions (else the next scale is
-    tried; at the last scale, their mean). Planes are reproduced exactly and the fill
-    never reaches further than ``max_half`` cells, so it is seam-free for a buffer of
-    that width; cells with no data within ``max_half`` stay NaN. Box sums come from
-    summed-area tables of the nine moments, evaluated only at the cells still empty.
+    tried; at the last scale, their mean). Planes are reproduced (to the height quantum)
+    and the fill never reaches further than ``max_half`` cells, so it is seam-free for a
+    buffer of that width; cells with no data within ``max_half`` stay NaN. Box sums come
+    from int64 summed-area tables of the nine moments, moved to the target cell in
+    integers, evaluated only at the cells still empty.
     """
     valid = np.isfinite(surface)
     out = surface.copy()
     if valid.all() or not valid.any():
         return out
     nr, nc = surface.shape
-    w = valid.astype(np.float64)
-    # centre z and the coordinates (rounding only; the fit is translation invariant)
-    z0 = float(np.median(surface[valid][:: max(1, int(valid.sum()) // 1000)]))
-    zz = np.where(valid, surface - z0, 0.0)
-    yy, xx = np.indices(surface.shape, dtype=np.float64)
-    xx -= nc // 2
-    yy -= nr // 2
+    w = valid.astype(np.int64)
+    zz = np.where(valid, np.round(np.where(valid, surface, 0.0) / Z_QUANTUM), 0).astype(np.int64)
+    yy, xx = np.indices(surface.shape, dtype=np.int64)
     fields = np.stack([w, w * xx, w * yy, w * xx * xx, w * xx * yy, w * yy * yy, zz, zz * xx, zz * yy])
-    sat = np.zeros((9, nr + 1, nc + 1))
+    sat = np.zeros((9, nr + 1, nc + 1), np.int64)
     np.cumsum(np.cumsum(fields, axis=1), axis=2, out=sat[:, 1:, 1:])
     del fields
     ti, tj = np.nonzero(~valid)
@@ -364,25 +364,36 @@ def _fill_planar(surface: np.ndarray, max_half: int, min_cells: int = 4) -> np.n
         j0 = np.clip(tj - h, 0, nc)
         j1 = np.clip(tj + h + 1, 0, nc)
         m = sat[:, i1, j1] - sat[:, i0, j1] - sat[:, i1, j0] + sat[:, i0, j0]
+        # moments about the target cell (xt, yt), exactly, in integers
+        xt, yt = tj.astype(np.int64), ti.astype(np.int64)
         s0 = m[0]
+        s1x = m[1] - xt * s0
+        s1y = m[2] - yt * s0
+        sxx = m[3] - 2 * xt * m[1] + xt * xt * s0
+        sxy = m[4] - xt * m[2] - yt * m[1] + xt * yt * s0
+        syy = m[5] - 2 * yt * m[2] + yt * yt * s0
+        sz = m[6]
+        sxz = m[7] - xt * m[6]
+        syz = m[8] - yt * m[6]
         last = h >= max_half
-        sel = s0 >= min_cells - 0.5
+        sel = s0 >= min_cells
         with np.errstate(invalid="ignore", divide="ignore"):
-            mx, my = m[1] / s0, m[2] / s0
-            cxx = m[3] / s0 - mx * mx
-            cxy = m[4] / s0 - mx * my
-            cyy = m[5] / s0 - my * my
-            mz = m[6] / s0
-            cxz = m[7] / s0 - mx * mz
-            cyz = m[8] / s0 - my * mz
+            f0 = s0.astype(np.float64)
+            mx, my = s1x / f0, s1y / f0
+            cxx = sxx / f0 - mx * mx
+            cxy = sxy / f0 - mx * my
+            cyy = syy / f0 - my * my
+            mz = sz / f0
+            cxz = sxz / f0 - mx * mz
+            cyz = syz / f0 - my * mz
             det = cxx * cyy - cxy * cxy
             # spread in both directions: smaller eigenvalue ≥ 5 % of a full box's variance
             lam_min = 0.5 * (cxx + cyy) - np.sqrt(0.25 * (cxx - cyy) ** 2 + cxy * cxy)
             good = sel & (lam_min >= 0.05 * h * (h + 1) / 3.0)
             bx = np.where(good, (cxz * cyy - cyz * cxy) / det, 0.0)
             by = np.where(good, (cyz * cxx - cxz * cxy) / det, 0.0)
-            val = mz + bx * (xx[ti, tj] - mx) + by * (yy[ti, tj] - my) + z0
-        take = good | (last & (s0 > 0.5))
+            val = (mz - bx * mx - by * my) * Z_QUANTUM
+        take = good | (last & (s0 > 0))
         out[ti[take], tj[take]] = val[take]
         if last:
             break

@@ -18,13 +18,17 @@ points within :meth:`CsfParams.neighbourhood` metres:
   fixed number of ``iterations``;
 - it fills empty cells by unbounded scan lines and runs the slope post-processing over
   whole connected regions; here empty cells are filled by local plane fits (reach
-  ``start_radius``) and the post-processing grows at most ``smooth_steps`` cells.
+  ``start_radius``) and the post-processing grows at most ``smooth_steps`` cells;
+- its cloth is one sheet, so a particle's fate depends, through the springs, on
+  particles arbitrarily far away. Here the cloth is simulated in blocks of ``block``
+  cells of the *global* grid, each with ``halo`` metres of cloth around it that is
+  simulated too and thrown away. A particle's height then depends only on the surface
+  within its block and halo, which is the same in every chunk: the reach is bounded by
+  construction (:meth:`CsfParams.neighbourhood`), not by the convergence of the springs.
 
 The spring step is a Jacobi (simultaneous) update over the 8 immediate and 8 distance-2
-neighbours, so information moves at most 2 cells per iteration: the cloth at a
-particle depends on the surface within 2·iterations + smooth_steps cells, plus the
-start window. The inverted surface holds each cell's lowest point (the reference
-takes the point nearest the particle, which can be a canopy return).
+neighbours. The inverted surface holds each cell's lowest point (the reference takes
+the point nearest the particle, which can be a canopy return).
 
 ``engine = "reference"`` runs the authors' C++ code from PyPI (``CSF``) instead, with its
 stdout silenced at the file-descriptor level and ``exportCloth=False`` (else it writes
@@ -64,17 +68,22 @@ class CsfParams(GroundParams):
     smooth_threshold: float = Field(0.3, gt=0, le=10, description="height difference (m) between neighbour cells counted as smooth")
     smooth_steps: int = Field(10, ge=0, le=200, description="cells the post-processing may grow from stuck particles")
     start_radius: float = Field(30.0, gt=0, le=500, description="each particle starts above the lowest point within this radius (m)")
+    block: int = Field(32, ge=4, le=1024, description="the cloth is simulated in blocks of this many cells of the global grid…")
+    halo: float = Field(24.0, ge=0, le=500, description="…each with this much cloth (m) around it, simulated and thrown away")
     engine: Literal["pointmill", "reference"] = Field(
         "pointmill", description="pointmill: vectorised and seam-free; reference: the authors' C++ package (not seam-free)")
     last_returns_only: bool = Field(True, description="only last (and only) returns can be ground, when return numbers are given")
 
+    def halo_cells(self) -> int:
+        return math.ceil(self.halo / self.cloth_resolution - 1e-9)
+
     def neighbourhood(self) -> float:
-        # start window and plane fill of empty cells: 2·start_radius; post-processing:
-        # smooth_steps; interpolation and margin: 8 cells. The spring steps add more in
-        # principle (see the module docstring); in practice the cloth settles within the
-        # start window, and the chunked tests check that.
+        # a particle depends on the start heights and the inverted surface within its
+        # block and halo (block − 1 + halo cells away); those depend on the lowest points
+        # within 2·start_radius (plane fill, then the start window); then the point's
+        # cell and the bilinear interpolation of the cloth: 2 cells
         r = self.cloth_resolution
-        return (2 * math.ceil(self.start_radius / r) + self.smooth_steps + 8) * r
+        return (self.block - 1 + self.halo_cells() + 2 * math.ceil(self.start_radius / r - 1e-9) + 2) * r
 
 
 PRESETS = {
@@ -176,6 +185,29 @@ def _simulate(hv, start, iterations, accel, move, smooth, smooth_thr, smooth_ste
     return pos
 
 
+@numba.njit(cache=True, nogil=True)
+def _simulate_blocks(hv, start, iterations, accel, move, smooth, smooth_thr, smooth_steps, substeps,
+                     row0, col0, block, halo):
+    """:func:`_simulate` on each ``block``² cells of the global grid (row0/col0: global
+    indices of row/column 0) with ``halo`` cells of cloth around it, keeping the block."""
+    nr, nc = hv.shape
+    out = np.empty_like(start)
+    for bi in range(row0 // block, (row0 + nr - 1) // block + 1):
+        r0 = max(bi * block - row0, 0)
+        r1 = min((bi + 1) * block - row0, nr)
+        w0 = max(r0 - halo, 0)
+        w1 = min(r1 + halo, nr)
+        for bj in range(col0 // block, (col0 + nc - 1) // block + 1):
+            c0 = max(bj * block - col0, 0)
+            c1 = min((bj + 1) * block - col0, nc)
+            v0 = max(c0 - halo, 0)
+            v1 = min(c1 + halo, nc)
+            sub = _simulate(hv[w0:w1, v0:v1].copy(), start[w0:w1, v0:v1].copy(), iterations, accel, move,
+                            smooth, smooth_thr, smooth_steps, substeps)
+            out[r0:r1, c0:c1] = sub[r0 - w0:r1 - w0, c0 - v0:c1 - v0]
+    return out
+
+
 def _cloth(x, y, z, cand, p: CsfParams, origin=(0.0, 0.0)):
     """(grid, cloth height in *original* z) for the seam-free engine."""
     res = p.cloth_resolution
@@ -192,8 +224,8 @@ def _cloth(x, y, z, cand, p: CsfParams, origin=(0.0, 0.0)):
     start = np.where(np.isfinite(start), start, 0.0)
     hv = np.where(valid, inv, np.nan)
     accel = -0.2 * p.time_step * p.time_step
-    cloth = _simulate(hv, start, p.iterations, accel, 1.0, p.slope_smooth,
-                      p.smooth_threshold, p.smooth_steps, _SUBSTEPS[p.rigidness])
+    cloth = _simulate_blocks(hv, start, p.iterations, accel, 1.0, p.slope_smooth, p.smooth_threshold,
+                             p.smooth_steps, _SUBSTEPS[p.rigidness], grid.row0, grid.col0, p.block, p.halo_cells())
     cloth = np.where(np.isfinite(top), -cloth, np.nan)
     return grid, cloth
 
