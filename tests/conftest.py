@@ -1,11 +1,14 @@
 """Shared fixtures: where the real sample data is, and small synthetic scenes with truth."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import pytest
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# ../shared/data beside the checkout; POINTMILL_SHARED_DATA points elsewhere (a git worktree)
+SHARED_DATA = Path(os.environ.get("POINTMILL_SHARED_DATA")
+                   or Path(__file__).resolve().parents[1].parent / "shared" / "data")
 
 
 def shared(*parts) -> Path:
