@@ -64,8 +64,9 @@ class DtmSpec(_Strict):
 
     A cell is interpolated inside a triangle whose circumscribed circle (which holds no
     ground point) is at most ``max_gap`` across; other cells within ``max_fill`` of a ground
-    point take the nearest one's height and are flagged in ``dtm_filled``; the rest are
-    NaN. Both rules are local, so the DTM is the same in every tiling.
+    point (within ``max_gap``, for cells that hold returns) take the nearest one's height
+    and are flagged in ``dtm_filled``; the rest are NaN. Both rules are local, so the DTM
+    is the same in every tiling.
     """
 
     max_gap: float = Field(50.0, gt=0, le=1000, description=(
@@ -74,7 +75,7 @@ class DtmSpec(_Strict):
     max_edge: float | None = Field(None, gt=0, description="also drop triangles with an edge longer than this (m)")
     max_fill: float = Field(10.0, ge=0, le=1000, description=(
         "other cells within this distance (m) of a ground point take the nearest one's height (flagged in "
-        "dtm_filled); further out the DTM is NaN"))
+        "dtm_filled; cells that hold returns, such as a wide roof, within max_gap); further out the DTM is NaN"))
     fill: Literal["nearest", "none"] = Field(
         "nearest", description="cells outside the kept triangles: nearest ground value within max_fill, or left NaN")
     thin: float = Field(1.0, ge=0, le=1, description=(
@@ -92,7 +93,7 @@ class DtmSpec(_Strict):
         """How far (m) a DTM cell depends on the ground points."""
         from pointmill.workers.raster import dtm_reach
 
-        return dtm_reach(self.max_gap, self.max_fill if self.fill == "nearest" else 0.0, cell, self.thin)
+        return dtm_reach(self.max_gap, self.max_fill, cell, self.thin)
 
 
 class HelmertSpec(_Strict):

@@ -105,3 +105,52 @@ def test_thinning_keeps_the_point_nearest_each_square_centre_in_any_order():
     for perm in ([0, 1, 2, 3, 4, 5], [5, 4, 3, 2, 1, 0], [3, 0, 4, 1, 5, 2]):
         xx, yy, zz = raster.thin_nearest_centre(x[perm], y[perm], z[perm], 1.0)
         assert sorted(zip(xx, yy, zz)) == expect
+
+
+def test_dtm_coverage_is_local_and_flags_every_cell():
+    """A cell's DTM depends only on the ground within dtm_reach of it: cropping the points
+    beyond that (a chunk's edge) changes no tile cell, also along a ragged data edge where the
+    convex hull and its slivers do change. Flags: 0 interpolated, 1 filled, 255 NaN."""
+    rng = np.random.default_rng(7)
+    n = 60000
+    x, y = rng.uniform(-150, 150, n), rng.uniform(-150, 150, n)
+    r = np.hypot(x, y)
+    ang = np.arctan2(y, x)
+    keep = r < 90 + 25 * np.sin(5 * ang)  # ragged outline, and a hall-sized hole inside
+    keep &= ~((np.abs(x - 20) < 35) & (np.abs(y + 10) < 30))
+    x, y = x[keep], y[keep]
+    z = 50 + 0.1 * x + np.sin(y / 7)
+    win = raster.RasterWindow(tile=40.0, cell=1.0, buffer=0.0, origin=(500060.0, 5700030.0))
+    lx, ly = x - 60.0, y - 30.0  # local to the tile (60..100, 30..70): on the ragged edge
+    full = raster.dtm(win, lx, ly, z, max_gap=30.0, max_fill=8.0)
+    reach = raster.dtm_reach(30.0, 8.0, 1.0, 0.0)
+    near = (lx > -reach) & (lx < 40 + reach) & (ly > -reach) & (ly < 40 + reach)
+    part = raster.dtm(win, lx[near], ly[near], z[near], max_gap=30.0, max_fill=8.0)
+    np.testing.assert_array_equal(full.flag, part.flag)
+    np.testing.assert_allclose(full.z, part.z, atol=1e-9, equal_nan=True)
+    assert {0, 1, 255} <= set(np.unique(full.flag).tolist())
+    assert np.isnan(full.z[full.flag == 255]).all() and np.isfinite(full.z[full.flag != 255]).all()
+
+
+def test_dtm_bridges_gaps_up_to_max_gap_and_fills_roofs():
+    """A 60 m hole in the ground: not interpolated with max_gap 40, filled within max_fill of
+    the ground, and everywhere when the cells hold returns (a hall's roof)."""
+    g = np.arange(-80.0, 80.0, 1.0) + 0.5
+    gx, gy = np.meshgrid(g, g)
+    hole = (np.abs(gx) < 30) & (np.abs(gy) < 30)
+    x, y = gx[~hole], gy[~hole]
+    z = 10.0 + 0.05 * x
+    win = raster.RasterWindow(tile=160.0, cell=1.0, buffer=0.0, origin=(-80.0, -80.0))
+    lx, ly = x + 80.0, y + 80.0
+    wide = raster.dtm(win, lx, ly, z, max_gap=100.0, max_fill=5.0)
+    rs, cs = slice(50, 110), slice(50, 110)  # the hole's rows/columns
+    assert (wide.flag[rs, cs] == 0).all()  # bridged
+    d = raster.dtm(win, lx, ly, z, max_gap=40.0, max_fill=5.0)
+    inner = d.flag[rs, cs]
+    assert (inner[20:40, 20:40] == 255).all() and (inner == 255).mean() > 0.5  # no terrain invented mid-hole
+    assert (inner[0:3, :] != 255).all() and (inner[:, -3:] != 255).all() and (inner == 1).sum() > 200
+    roof = np.zeros(win.shape, bool)
+    roof[rs, cs] = True
+    d2 = raster.dtm(win, lx, ly, z, max_gap=40.0, max_fill=5.0, data=roof)
+    assert (d2.flag[rs, cs] != 255).all() and (d2.flag[rs, cs] == 1).sum() > 1500
+    np.testing.assert_allclose(d2.z[rs, cs], wide.z[rs, cs], atol=0.05 * 30 + 1e-9)

@@ -131,16 +131,19 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     tic = time.perf_counter()
     want_dsm = bool({"dsm", "chm", "morphology"} & set(ctx.products))
     want_dtm = bool({"dtm", "chm", "morphology"} & set(ctx.products))
+    top = None
+    if want_dsm or want_dtm:
+        top = raster.highest(win, chunk.x[valid], chunk.y[valid], chunk.z[valid])
     if want_dsm:
-        layers["dsm"] = raster.dsm(win, chunk.x[valid], chunk.y[valid], chunk.z[valid], ctx.dsm_fill_holes)
+        layers["dsm"] = raster.fill_small_holes(top, ctx.dsm_fill_holes)
     t["dsm"] = time.perf_counter() - tic
     tic = time.perf_counter()
     if want_dtm:
         # only the tile is interpolated, unless the morphology stage needs heights above
-        # ground across the buffer
+        # ground across the buffer; cells with returns are filled as far as max_gap
         d = raster.dtm(win, chunk.x[ground], chunk.y[ground], chunk.z[ground], max_gap=ctx.dtm_max_gap,
                        max_edge=ctx.dtm_max_edge, max_fill=ctx.dtm_max_fill, fill=ctx.dtm_fill,
-                       margin=ctx.dtm_margin(), thin=ctx.dtm_thin)
+                       margin=ctx.dtm_margin(), thin=ctx.dtm_thin, data=np.isfinite(top))
         layers["dtm"] = d.z
         layers[DTM_FILLED] = d.flag
     t["dtm"] = time.perf_counter() - tic

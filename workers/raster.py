@@ -321,14 +321,16 @@ def _tin_cells(tri, px, py, pz, x0, y1, cell, r0, r1, c0, c1, gap2, edge2, out):
 
 
 @numba.njit(cache=True, nogil=True)
-def _nearest_fill(gx, gy, gz, ox, oy, cell, gc0, gr0, r0, r1, c0, c1, max_fill, z, flag):
+def _nearest_fill(gx, gy, gz, ox, oy, cell, gc0, gr0, r0, r1, c0, c1, max_fill, max_data, data, z, flag):
     """Cells [r0, r1) × [c0, c1) not yet set: the height of the nearest ground point within
-    ``max_fill`` (ties: the lowest, then the lowest x, then y), flagged 1; distances from
-    absolute coordinates (global cell index × cell against local + origin)."""
+    ``max_fill`` (``max_data`` for cells where ``data`` is true; ties: the lowest, then the
+    lowest x, then y), flagged 1; distances from absolute coordinates (global cell index ×
+    cell against local + origin)."""
     n = gx.shape[0]
     if n == 0:
         return
-    g = max(max_fill, 4.0 * cell)
+    reach = max(max_fill, max_data)
+    g = max(reach, 4.0 * cell)
     xmin, ymin = gx.min(), gy.min()
     nbx = int((gx.max() - xmin) / g) + 1
     nby = int((gy.max() - ymin) / g) + 1
@@ -344,14 +346,15 @@ def _nearest_fill(gx, gy, gz, ox, oy, cell, gc0, gr0, r0, r1, c0, c1, max_fill, 
     for i in range(n):
         order[pos[bid[i]]] = i
         pos[bid[i]] += 1
-    f2 = max_fill * max_fill
-    m = int(math.ceil(max_fill / g)) + 1
+    m = int(math.ceil(reach / g)) + 1
     for r in range(r0, r1):
         yc = (gr0 - r + 0.5) * cell  # absolute
         ycl = yc - oy
         for col in range(c0, c1):
             if flag[r, col] != 255:
                 continue
+            f = max_data if data[r, col] else max_fill
+            f2 = f * f
             xc = (gc0 + col + 0.5) * cell
             bi = int(math.floor((xc - ox - xmin) / g))
             bj = int(math.floor((ycl - ymin) / g))
@@ -379,14 +382,18 @@ def _nearest_fill(gx, gy, gz, ox, oy, cell, gc0, gr0, r0, r1, c0, c1, max_fill, 
 
 
 def dtm(win: RasterWindow, x, y, z, *, max_gap: float = 50.0, max_edge: float | None = None,
-        max_fill: float = 10.0, fill: str = "nearest", margin: float | None = None, thin: float = 0.0) -> Dtm:
+        max_fill: float = 10.0, fill: str = "nearest", margin: float | None = None, thin: float = 0.0,
+        data: np.ndarray | None = None) -> Dtm:
     """Digital terrain model from ground points (local coordinates): linear TIN at cell centres.
 
     A cell is interpolated (flag 0) inside a Delaunay triangle whose circumscribed circle
     is at most ``max_gap`` m across (and, with ``max_edge``, whose edges are at most that
-    long). Other cells within ``max_fill`` m of a ground point take the nearest one's
-    height (flag 1) when ``fill == "nearest"``; the rest are NaN (flag 255). So the value
-    of a cell depends only on the ground points within :func:`dtm_reach` of it. With
+    long). When ``fill == "nearest"``, the other cells take the height of the nearest
+    ground point within ``max_fill`` m, or within ``max_gap`` m for the cells where
+    ``data`` (a raster of the window) is true: cells that hold returns, such as the roof
+    of a hall too wide for the TIN (flag 1). The rest are NaN (flag 255): no terrain is
+    invented further than ``max_fill`` from the data. So the value of a cell depends only
+    on the ground points within :func:`dtm_reach` of it (and on ``data`` there). With
     ``margin`` (metres) only the cells of the tile plus that margin are computed; with
     ``thin`` > 0 the TIN keeps at most one point per square of ``thin × cell`` (the one
     nearest its centre).
@@ -410,7 +417,7 @@ def dtm(win: RasterWindow, x, y, z, *, max_gap: float = 50.0, max_edge: float | 
     if thin > 0:
         x, y, z = thin_nearest_centre(x, y, z, thin * win.cell, win.origin)
     # only the ground points that can matter to the wanted cells (the TIN is the costliest step)
-    reach = max(max_gap, max_fill if fill == "nearest" else 0.0) + win.cell
+    reach = max(max_gap, max_fill) + win.cell
     lx0, lx1 = win.x0 + c0 * win.cell - reach, win.x0 + c1 * win.cell + reach
     ly1, ly0 = win.y1 - r0 * win.cell + reach, win.y1 - r1 * win.cell - reach
     keep = (x >= lx0) & (x <= lx1) & (y >= ly0) & (y <= ly1)
@@ -434,10 +441,11 @@ def dtm(win: RasterWindow, x, y, z, *, max_gap: float = 50.0, max_edge: float | 
         # sampling profiler (Dask's) still holds this frame
         dt = None
     flag[np.isfinite(out)] = INTERPOLATED
-    if fill == "nearest" and max_fill > 0:
+    if fill == "nearest" and (max_fill > 0 or data is not None):
         gc0, gr0 = win.global_corner
+        has = np.zeros((h, w), bool) if data is None else np.asarray(data, bool)
         _nearest_fill(x, y, z, float(win.origin[0]), float(win.origin[1]), float(win.cell), gc0, gr0,
-                      r0, r1, c0, c1, float(max_fill), out, flag)
+                      r0, r1, c0, c1, float(max_fill), float(max_gap) if data is not None else 0.0, has, out, flag)
     return Dtm(out, flag)
 
 

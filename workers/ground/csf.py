@@ -68,8 +68,8 @@ class CsfParams(GroundParams):
     smooth_threshold: float = Field(0.3, gt=0, le=10, description="height difference (m) between neighbour cells counted as smooth")
     smooth_steps: int = Field(10, ge=0, le=200, description="cells the post-processing may grow from stuck particles")
     start_radius: float = Field(30.0, gt=0, le=500, description="each particle starts above the lowest point within this radius (m)")
-    block: int = Field(32, ge=4, le=1024, description="the cloth is simulated in blocks of this many cells of the global grid…")
-    halo: float = Field(24.0, ge=0, le=500, description="…each with this much cloth (m) around it, simulated and thrown away")
+    block: int = Field(64, ge=4, le=1024, description="the cloth is simulated in blocks of this many cells of the global grid…")
+    halo: float = Field(48.0, ge=0, le=500, description="…each with this much cloth (m) around it, simulated and thrown away")
     engine: Literal["pointmill", "reference"] = Field(
         "pointmill", description="pointmill: vectorised and seam-free; reference: the authors' C++ package (not seam-free)")
     last_returns_only: bool = Field(True, description="only last (and only) returns can be ground, when return numbers are given")
