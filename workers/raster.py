@@ -325,12 +325,12 @@ def _nearest_fill(gx, gy, gz, ox, oy, cell, gc0, gr0, r0, r1, c0, c1, max_fill, 
     """Cells [r0, r1) × [c0, c1) not yet set: the height of the nearest ground point within
     ``max_fill`` (``max_data`` for cells where ``data`` is true; ties: the lowest, then the
     lowest x, then y), flagged 1; distances from absolute coordinates (global cell index ×
-    cell against local + origin)."""
+    cell against local + origin). Buckets are searched ring by ring until no unseen point
+    can be as near (the result does not depend on the bucket size)."""
     n = gx.shape[0]
     if n == 0:
         return
-    reach = max(max_fill, max_data)
-    g = max(reach, 4.0 * cell)
+    g = max(4.0 * cell, 2.0)
     xmin, ymin = gx.min(), gy.min()
     nbx = int((gx.max() - xmin) / g) + 1
     nby = int((gy.max() - ymin) / g) + 1
@@ -346,36 +346,53 @@ def _nearest_fill(gx, gy, gz, ox, oy, cell, gc0, gr0, r0, r1, c0, c1, max_fill, 
     for i in range(n):
         order[pos[bid[i]]] = i
         pos[bid[i]] += 1
-    m = int(math.ceil(reach / g)) + 1
     for r in range(r0, r1):
         yc = (gr0 - r + 0.5) * cell  # absolute
-        ycl = yc - oy
         for col in range(c0, c1):
             if flag[r, col] != 255:
                 continue
             f = max_data if data[r, col] else max_fill
+            if f <= 0.0:
+                continue
             f2 = f * f
             xc = (gc0 + col + 0.5) * cell
             bi = int(math.floor((xc - ox - xmin) / g))
-            bj = int(math.floor((ycl - ymin) / g))
+            bj = int(math.floor((yc - oy - ymin) / g))
             best = -1
             bd = np.inf
-            for jj in range(max(bj - m, 0), min(bj + m, nby - 1) + 1):
-                for ii in range(max(bi - m, 0), min(bi + m, nbx - 1) + 1):
-                    k = jj * nbx + ii
-                    for q in range(start[k], start[k + 1]):
-                        i = order[q]
-                        dx = xc - (gx[i] + ox)
-                        dy = yc - (gy[i] + oy)
-                        d2 = dx * dx + dy * dy
-                        if d2 > f2 or d2 > bd:
-                            continue
-                        if d2 == bd:  # exact tie: lowest z, then x, then y
-                            j = best
-                            if gz[i] > gz[j] or (gz[i] == gz[j] and (gx[i] > gx[j] or (gx[i] == gx[j] and gy[i] >= gy[j]))):
-                                continue
-                        bd = d2
-                        best = i
+            ring = 0
+            while True:
+                for jj in range(bj - ring, bj + ring + 1):
+                    if jj < 0 or jj >= nby:
+                        continue
+                    edge = jj == bj - ring or jj == bj + ring
+                    step = 1 if edge else 2 * ring
+                    ii = bi - ring
+                    while ii <= bi + ring:
+                        if 0 <= ii < nbx:
+                            k = jj * nbx + ii
+                            for q in range(start[k], start[k + 1]):
+                                i = order[q]
+                                dx = xc - (gx[i] + ox)
+                                dy = yc - (gy[i] + oy)
+                                d2 = dx * dx + dy * dy
+                                if d2 > f2 or d2 > bd:
+                                    continue
+                                if d2 == bd:  # exact tie: lowest z, then x, then y
+                                    j = best
+                                    if gz[i] > gz[j] or (gz[i] == gz[j] and (
+                                            gx[i] > gx[j] or (gx[i] == gx[j] and gy[i] >= gy[j]))):
+                                        continue
+                                bd = d2
+                                best = i
+                        ii += step if step > 0 else 1
+                # every point beyond this ring is at least ring·g away
+                lim = ring * g
+                if lim * lim > min(bd, f2):
+                    break
+                if bi - ring < 0 and bj - ring < 0 and bi + ring >= nbx - 1 and bj + ring >= nby - 1:
+                    break
+                ring += 1
             if best >= 0:
                 z[r, col] = gz[best]
                 flag[r, col] = 1

@@ -17,11 +17,14 @@
 4. Repeat until no point is added or ``max_iterations`` is reached.
 
 Candidates are last/only returns when return numbers are given. Points outside the TIN
-(beyond the seeds' convex hull, only at the edges of the data), or in a facet with an edge
-longer than 3·seed_cell (the hull's slivers, whose shape depends on far-away points), are
-tested against their nearest ground vertex instead. Seam-free in practice with a buffer of
-:meth:`PtinParams.neighbourhood`: a triangle depends only on points inside its
-circumcircle, and facets near the chunk's edge (the convex hull) lie in the buffer.
+(beyond the seeds' convex hull, only at the edges of the data), or in a facet whose
+circumcircle is wider than 3·seed_cell (the hull's slivers, whose shape depends on
+far-away points), are tested against their nearest ground vertex instead (ties: the
+lowest, then x, then y). Seeds, insertion order and a point on an edge shared by two
+facets are decided by global keys, so every chunk resolves them alike. Seam-free in
+practice with a buffer of :meth:`PtinParams.neighbourhood` (the real-data seam tests check
+it): a kept facet depends only on the points inside its circumcircle, but the
+densification iterates, so its reach is not bounded by construction.
 Defaults follow TerraScan's (max building size 60 m, iteration angle 6°, distance 1.4 m).
 
 Cost: the TIN is built once, by batch insertions. After each batch only the candidates
