@@ -27,7 +27,9 @@ def ign_mosaic(tmp_path_factory):
     spec = JobSpec.parse({"catalog": str(root / "c.sqlite"), "output": str(root / "ign.zarr"), "crs": "EPSG:2154",
                           "tile": 50.0, "cell": 0.5})
     results = run_serial(spec)
-    assert len(results) == 6 and all(r.status == "done" for r in results)
+    # the tiles end exactly at 770650 and 6277600, and points lie on those lines: the data's
+    # closed extent adds a row and a column of tiles that hold them
+    assert len(results) == 12 and sum(r.status == "done" for r in results) >= 6 + 5
     return zarr.open_group(spec.output, mode="r")
 
 
@@ -58,28 +60,30 @@ def test_no_gaps_at_tile_joins(ign_mosaic):
     xs, ys = np.asarray(g["x"][:]), np.asarray(g["y"][:])
     dtm = np.asarray(g["dtm"][:])
     dsm = np.asarray(g["dsm"][:])
-    assert dtm.shape == (200, 300)
-    assert np.isfinite(dtm).all()
+    assert dtm.shape == (300, 400)  # 200 × 300 cells of data, and the tiles of its north and east edges
+    assert np.isfinite(dtm[100:, :300]).all()
     # cells that hold at least one input point (noise classes aside)
     has = np.zeros(dsm.shape, bool)
     for f in IGN:
         las = laspy.read(str(f))
         keep = ~np.isin(np.asarray(las.classification), (7, 18))
         c = np.floor((np.asarray(las.x)[keep] - (xs[0] - 0.25)) / 0.5).astype(int)
-        r = np.floor(((ys[0] + 0.25) - np.asarray(las.y)[keep]) / 0.5).astype(int)
-        ok = (r >= 0) & (r < 200) & (c >= 0) & (c < 300)
+        r = np.ceil(((ys[0] + 0.25) - np.asarray(las.y)[keep]) / 0.5).astype(int) - 1  # cells are [y0, y1)
+        ok = (r >= 0) & (r < 300) & (c >= 0) & (c < 400)
         has[r[ok], c[ok]] = True
-    assert has.mean() > 0.8
+    assert has[100:, :300].mean() > 0.8
+    # the points on the data's east and north edges (x = 770650, y = 6277600) are in the mosaic
+    assert has[:, 300].sum() > 10 and has[99, :].sum() > 10
     # a cell whose only points the noise stage flagged stays empty: rare, and no likelier at joins
     missing = ~np.isfinite(dsm) & has
     assert missing.mean() < 0.001, missing.sum()
     # the cells along the tile joins (every 100 cells = 50 m) in particular, and no step there
     joins = np.zeros(dsm.shape, bool)
     joins[:, [99, 100, 199, 200]] = True
-    joins[[99, 100], :] = True
+    joins[[199, 200], :] = True
     assert (joins & has).sum() > 800
     assert missing[joins].sum() <= max(1, 3 * missing.mean() * joins.sum()), missing[joins].sum()
     for j in (100, 200):
-        step = np.abs(dtm[:, j] - dtm[:, j - 1])
-        inner = np.abs(dtm[:, j - 3] - dtm[:, j - 4])
+        step = np.abs(dtm[100:, j] - dtm[100:, j - 1])  # the rows of the data
+        inner = np.abs(dtm[100:, j - 3] - dtm[100:, j - 4])
         assert np.median(step) <= np.median(inner) + 0.02

@@ -118,7 +118,7 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     ground = np.zeros(len(chunk), bool)
     n_reach = noise_params.neighbourhood() if getattr(noise_params, "enabled", True) else 0.0
     usable = valid & _near_tile(chunk, ctx.buffer - n_reach) if ctx.buffer - n_reach > 0 else valid
-    if usable.sum() >= 3:
+    if usable.any():  # a rule on the chunk's point count would not be local
         g = classify_ground(chunk.x[usable], chunk.y[usable], chunk.z[usable], ctx.ground_method, ctx.ground_params,
                             classification=chunk.classification[usable], return_number=chunk.return_number[usable],
                             number_of_returns=chunk.number_of_returns[usable], origin=chunk.origin)
