@@ -5,12 +5,10 @@ tiles (vendor ground is a subset of the truth, so the DTM is scored instead of k
 """
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+from .conftest import SHARED_DATA as DATA
 pytestmark = [pytest.mark.realdata,
               pytest.mark.skipif(not (DATA / "isprs").is_dir(), reason="../shared/data is absent")]
 
