@@ -94,6 +94,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=str(Path(__file__).resolve().parents[2] / "shared" / "data"))
     ap.add_argument("--dask", action="store_true", help="run each job on a LocalCluster, as `pointmill run` does")
+    ap.add_argument("--only", choices=("ign", "lasr"), help="only the IGN rows, or only the lasR row")
     args = ap.parse_args(argv)
     from pointmill.service.cmd_run import spec_from_inputs
     from pointmill.service.spec import JobSpec
@@ -142,13 +143,15 @@ def main(argv=None) -> int:
                                   "crs": "EPSG:2154", "area": AREA, "tile": tile, "cell": 0.5, **options})
         return make
 
-    pair("IGN, defaults (noise on, SMRF)", cli(ign, "ign", 0.5), ign)
-    pair("IGN, [noise] enabled = false", job("nonoise", noise={"enabled": False}))
-    pair('IGN, noise off, [ground] method = "existing"',
-         job("existing", noise={"enabled": False}, ground={"method": "existing"}))
-    pair("IGN, the same with [dtm] thin = 0",
-         job("thin0", noise={"enabled": False}, ground={"method": "existing"}, dtm={"thin": 0.0}))
-    pair("lasR forest, defaults, cell 1 m", cli(lasr, "lasr", 1.0), lasr)
+    if args.only != "lasr":
+        pair("IGN, defaults (noise on, SMRF)", cli(ign, "ign", 0.5), ign)
+        pair("IGN, [noise] enabled = false", job("nonoise", noise={"enabled": False}))
+        pair('IGN, noise off, [ground] method = "existing"',
+             job("existing", noise={"enabled": False}, ground={"method": "existing"}))
+        pair("IGN, the same with [dtm] thin = 0",
+             job("thin0", noise={"enabled": False}, ground={"method": "existing"}, dtm={"thin": 0.0}))
+    if args.only != "ign":
+        pair("lasR forest, defaults, cell 1 m", cli(lasr, "lasr", 1.0), lasr)
 
     print("\n| job | DSM | DTM | CHM | dtm_filled flags differing |")
     print("|---|---|---|---|---|")

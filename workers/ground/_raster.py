@@ -50,6 +50,10 @@ class CellGrid:
 
     @classmethod
     def of(cls, x: np.ndarray, y: np.ndarray, cell: float, pad: int = 1, origin=(0.0, 0.0)) -> "CellGrid":
+        """The points' bounding box of cells plus ``pad`` cells on every side. An empty cell
+        inside the grid and a cell outside it are not the same to every operation (an
+        opening reads the erosions of empty cells next to the data), so ``pad`` must cover
+        the reach of what runs on the grid: then the result does not depend on the extent."""
         ox, oy = float(origin[0]), float(origin[1])
         gx = np.floor((np.asarray(x, np.float64) + ox) / cell).astype(np.int64)
         gy = np.floor((np.asarray(y, np.float64) + oy) / cell).astype(np.int64)

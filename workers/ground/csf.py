@@ -202,18 +202,37 @@ def _simulate_blocks(hv, start, iterations, accel, move, smooth, smooth_thr, smo
             c1 = min((bj + 1) * block - col0, nc)
             v0 = max(c0 - halo, 0)
             v1 = min(c1 + halo, nc)
+            core = hv[r0:r1, c0:c1]
+            if not np.isfinite(core).any():  # no surface: no point can need this block's cloth
+                out[r0:r1, c0:c1] = np.nan
+                continue
             sub = _simulate(hv[w0:w1, v0:v1].copy(), start[w0:w1, v0:v1].copy(), iterations, accel, move,
                             smooth, smooth_thr, smooth_steps, substeps)
             out[r0:r1, c0:c1] = sub[r0 - w0:r1 - w0, c0 - v0:c1 - v0]
     return out
 
 
+def _block_grid(x, y, res, origin, reach, block, halo) -> CellGrid:
+    """The cloth's grid: every block of the global grid within ``reach`` cells of the points
+    (where the start heights and the filled surface can exist), each with its whole halo, so
+    that a block's window is the same in every chunk, however far the chunk's points reach."""
+    ox, oy = float(origin[0]), float(origin[1])
+    gx = np.floor((np.asarray(x, np.float64) + ox) / res).astype(np.int64)
+    gy = np.floor((np.asarray(y, np.float64) + oy) / res).astype(np.int64)
+    c0 = (int(gx.min()) - reach) // block * block - halo
+    c1 = ((int(gx.max()) + reach) // block + 1) * block + halo
+    r0 = (int(gy.min()) - reach) // block * block - halo
+    r1 = ((int(gy.max()) + reach) // block + 1) * block + halo
+    col, row = gx - c0, gy - r0
+    return CellGrid(res, c0, r0, r1 - r0, c1 - c0, col, row, row * (c1 - c0) + col, (ox, oy))
+
+
 def _cloth(x, y, z, cand, p: CsfParams, origin=(0.0, 0.0)):
     """(grid, cloth height in *original* z) for the seam-free engine."""
     res = p.cloth_resolution
-    grid = CellGrid.of(x, y, res, pad=2, origin=origin)
-    zmin = grid.reduce_min(z, cand)
     reach = max(1, math.ceil(p.start_radius / res))
+    grid = _block_grid(x, y, res, origin, 2 * reach + 2, p.block, p.halo_cells())
+    zmin = grid.reduce_min(z, cand)
     zfill = fill_planar(zmin, reach)
     inv = -zfill  # inverted surface: the lowest point becomes the highest
     valid = np.isfinite(inv)

@@ -90,7 +90,9 @@ def pmf(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PmfParams | None = 
     cand = candidates(n, return_number, number_of_returns, params.last_returns_only)
     if not cand.any():  # also when there are no points at all
         return np.zeros(n, bool)
-    grid = CellGrid.of(x, y, params.cell, origin=origin)
+    # the grid holds every empty cell within the largest opening's radius of the data (the
+    # opening reads their erosions), whatever the chunk's extent
+    grid = CellGrid.of(x, y, params.cell, pad=(params.windows()[-1] - 1) // 2 + 2, origin=origin)
     surface = grid.reduce_min(z, cand)
     ground = cand.copy()
     for w, dh in zip(params.windows(), params.thresholds()):
