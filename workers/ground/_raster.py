@@ -50,10 +50,9 @@ class CellGrid:
 
     @classmethod
     def of(cls, x: np.ndarray, y: np.ndarray, cell: float, pad: int = 1, origin=(0.0, 0.0)) -> "CellGrid":
-        """The points' bounding box of cells plus ``pad`` cells on every side. An empty cell
-        inside the grid and a cell outside it are not the same to every operation (an
-        opening reads the erosions of empty cells next to the data), so ``pad`` must cover
-        the reach of what runs on the grid: then the result does not depend on the extent."""
+        """The points' bounding box of cells plus ``pad`` cells on every side. Operations on
+        the grid treat an empty cell as no data, the same as a cell outside the grid, so the
+        result does not depend on the extent (which follows the chunk's points)."""
         ox, oy = float(origin[0]), float(origin[1])
         gx = np.floor((np.asarray(x, np.float64) + ox) / cell).astype(np.int64)
         gy = np.floor((np.asarray(y, np.float64) + oy) / cell).astype(np.int64)
@@ -230,7 +229,7 @@ def _square3_min_padded(p, q, t):
 
 
 @numba.njit(cache=True, nogil=True)
-def _progressive_kernel(surface, radii, thresholds, sq, cr):
+def _progressive_kernel(surface, radii, thresholds, sq, cr, present):
     """Fused progressive opening (see :func:`progressive_openings`); ``sq[r]``/``cr[r]``
     are the octagon's square and diamond parts for radius r."""
     nr, nc = surface.shape
@@ -260,7 +259,9 @@ def _progressive_kernel(surface, radii, thresholds, sq, cr):
         for i in range(1, nr + 1):
             for j in range(1, nc + 1):
                 v = e[i, j]
-                d[i, j] = -np.inf if v == np.inf else v
+                # only the erosions of data cells and the empty cells next to them are dilated
+                # (near_data): the same whatever the grid's extent
+                d[i, j] = -np.inf if (v == np.inf or not present[i - 1, j - 1]) else v
         for _ in range(sq[r]):
             _square3_max_padded(d, d2, t)
             d, d2 = d2, d
@@ -294,14 +295,28 @@ def progressive_openings(surface: np.ndarray, radii, thresholds) -> np.ndarray:
     rmax = int(radii.max())
     sq = np.array([octagon_parts(r)[0] for r in range(rmax + 1)], np.int64)
     cr = np.array([octagon_parts(r)[1] for r in range(rmax + 1)], np.int64)
-    return _progressive_kernel(np.ascontiguousarray(surface, np.float64), radii, thresholds, sq, cr)
+    return _progressive_kernel(np.ascontiguousarray(surface, np.float64), radii, thresholds, sq, cr,
+                               near_data(surface))
+
+
+NEAR = 1  # cells: an empty cell this close to a data cell counts in the openings
+
+
+def near_data(surface: np.ndarray) -> np.ndarray:
+    """Data cells and the empty cells within :data:`NEAR` cells (3×3 steps) of one: the cells
+    whose erosions the openings dilate. A rule on the data alone, so that the grid's extent
+    (which follows a chunk's points, with :data:`NEAR` cells of padding) never matters; the
+    gaps between sparse returns count, the far side of a data edge does not."""
+    valid = np.isfinite(surface)
+    return _dilate_octagon(np.where(valid, 1.0, -np.inf), NEAR, 0) > 0
 
 
 def close_radius1(surface: np.ndarray) -> np.ndarray:
-    """Closing with the 3×3 cross (NaN ignored): fills pits one or two cells wide."""
+    """Closing with the 3×3 cross (NaN ignored: only the data cells' dilations are eroded, so
+    an empty cell is the same inside the grid as outside it): fills pits one cell wide."""
     valid = np.isfinite(surface)
     d = _cross(np.where(valid, surface, -np.inf), np.maximum)
-    return _cross(np.where(np.isinf(d), np.inf, d), np.minimum)
+    return _cross(np.where(np.isinf(d) | ~valid, np.inf, d), np.minimum)
 
 
 # -- local inpainting ------------------------------------------------------------------

@@ -120,7 +120,10 @@ def _springs(pos, nxt, movable, move):
                     jj = j + dj
                     if jj < 0 or jj >= nc:
                         continue
-                    s += pos[ii, jj]
+                    v = pos[ii, jj]
+                    if v != v:  # no particle there
+                        continue
+                    s += v
                     k += 1
             p = pos[i, j]
             nxt[i, j] = p + move * (s / k - p) if k > 0 else p
@@ -133,6 +136,10 @@ def _simulate(hv, start, iterations, accel, move, smooth, smooth_thr, smooth_ste
     pos = start.copy()
     old = start.copy()
     movable = np.ones((nr, nc), np.bool_)
+    for i in range(nr):
+        for j in range(nc):
+            if start[i, j] != start[i, j]:  # NaN start: no particle
+                movable[i, j] = False
     nxt = pos.copy()
     for _ in range(iterations):
         # Verlet step with damping 0.01 (the reference's DAMPING)
@@ -239,13 +246,14 @@ def _cloth(x, y, z, cand, p: CsfParams, origin=(0.0, 0.0)):
     from scipy import ndimage
 
     top = ndimage.maximum_filter(np.where(valid, inv, -np.inf), size=2 * reach + 1, mode="constant", cval=-np.inf)
-    start = np.where(np.isfinite(top), top + 0.05, np.nan)
-    start = np.where(np.isfinite(start), start, 0.0)
+    # particles only where there is a surface (the lowest points, plane-filled up to
+    # start_radius): a rule on the data, so the grid's extent does not matter
+    start = np.where(np.isfinite(top) & valid, top + 0.05, np.nan)
     hv = np.where(valid, inv, np.nan)
     accel = -0.2 * p.time_step * p.time_step
     cloth = _simulate_blocks(hv, start, p.iterations, accel, 1.0, p.slope_smooth, p.smooth_threshold,
                              p.smooth_steps, _SUBSTEPS[p.rigidness], grid.row0, grid.col0, p.block, p.halo_cells())
-    cloth = np.where(np.isfinite(top), -cloth, np.nan)
+    cloth = np.where(np.isfinite(start), -cloth, np.nan)
     return grid, cloth
 
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 from pydantic import Field
 
-from ._raster import CellGrid, dilate, erode
+from ._raster import CellGrid, dilate, erode, near_data
 from .registry import GroundParams, register
 from .smrf import candidates
 
@@ -76,8 +76,11 @@ PRESETS = {
 
 def _opening(surface: np.ndarray, r: int) -> np.ndarray:
     """Opening by octagon(r), NaN = no data (ignored)."""
-    e = erode(np.where(np.isfinite(surface), surface, np.inf), r)
-    return dilate(np.where(np.isinf(e), -np.inf, e), r)
+    valid = np.isfinite(surface)
+    e = erode(np.where(valid, surface, np.inf), r)
+    # only the erosions of data cells and the empty cells next to them are dilated: the same
+    # whatever the grid's extent (see _raster.near_data)
+    return dilate(np.where(np.isinf(e) | ~near_data(surface), -np.inf, e), r)
 
 
 @register("pmf", PmfParams, description="Progressive Morphological Filter: openings with growing windows",
@@ -90,9 +93,7 @@ def pmf(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PmfParams | None = 
     cand = candidates(n, return_number, number_of_returns, params.last_returns_only)
     if not cand.any():  # also when there are no points at all
         return np.zeros(n, bool)
-    # the grid holds every empty cell within the largest opening's radius of the data (the
-    # opening reads their erosions), whatever the chunk's extent
-    grid = CellGrid.of(x, y, params.cell, pad=(params.windows()[-1] - 1) // 2 + 2, origin=origin)
+    grid = CellGrid.of(x, y, params.cell, origin=origin)
     surface = grid.reduce_min(z, cand)
     ground = cand.copy()
     for w, dh in zip(params.windows(), params.thresholds()):

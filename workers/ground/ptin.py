@@ -520,7 +520,7 @@ def ptin(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: PtinParams | None 
         from ._raster import CellGrid
         from .pmf import _opening
 
-        sg = CellGrid.of(x[seeds], y[seeds], p.seed_cell, pad=r + 2, origin=(ox, oy))
+        sg = CellGrid.of(x[seeds], y[seeds], p.seed_cell, origin=(ox, oy))
         surf = sg.reduce_min(z[seeds])
         o = _opening(surf, r)
         with np.errstate(invalid="ignore"):

@@ -79,9 +79,7 @@ def candidates(n: int, return_number=None, number_of_returns=None, last_only: bo
 
 def smrf_surface(x, y, z, params: SmrfParams, cand: np.ndarray, origin=(0.0, 0.0)):
     """(grid, provisional DEM, its slope) of SMRF; exposed for the DTM and for tests."""
-    # empty cells within the opening's radius of the data are no data *inside* the grid, and
-    # the opening reads their erosions: the grid must hold them all, whatever the chunk's extent
-    grid = CellGrid.of(x, y, params.cell, pad=params.radius_cells() + 2, origin=origin)
+    grid = CellGrid.of(x, y, params.cell, origin=origin)
     zmin = grid.reduce_min(z, cand)
     with np.errstate(invalid="ignore"):
         low = (close_radius1(zmin) - zmin) > params.low_outlier_threshold * params.cell
