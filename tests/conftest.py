@@ -19,7 +19,9 @@ from pathlib import Path
 
 import pytest
 
-SHARED_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+# ../shared/data beside the checkout; POINTMILL_SHARED_DATA points elsewhere (a git worktree)
+SHARED_DATA = Path(os.environ.get("POINTMILL_SHARED_DATA")
+                   or Path(__file__).resolve().parents[1].parent / "shared" / "data")
 SLOW_S = 5.0
 
 _ROOTS = tuple({str(SHARED_DATA), os.path.realpath(SHARED_DATA)})

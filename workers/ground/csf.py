@@ -18,13 +18,17 @@ points within :meth:`CsfParams.neighbourhood` metres:
   fixed number of ``iterations``;
 - it fills empty cells by unbounded scan lines and runs the slope post-processing over
   whole connected regions; here empty cells are filled by local plane fits (reach
-  ``start_radius``) and the post-processing grows at most ``smooth_steps`` cells.
+  ``start_radius``) and the post-processing grows at most ``smooth_steps`` cells;
+- its cloth is one sheet, so a particle's fate depends, through the springs, on
+  particles arbitrarily far away. Here the cloth is simulated in blocks of ``block``
+  cells of the *global* grid, each with ``halo`` metres of cloth around it that is
+  simulated too and thrown away. A particle's height then depends only on the surface
+  within its block and halo, which is the same in every chunk: the reach is bounded by
+  construction (:meth:`CsfParams.neighbourhood`), not by the convergence of the springs.
 
 The spring step is a Jacobi (simultaneous) update over the 8 immediate and 8 distance-2
-neighbours, so information moves at most 2 cells per iteration: the cloth at a
-particle depends on the surface within 2·iterations + smooth_steps cells, plus the
-start window. The inverted surface holds each cell's lowest point (the reference
-takes the point nearest the particle, which can be a canopy return).
+neighbours. The inverted surface holds each cell's lowest point (the reference takes
+the point nearest the particle, which can be a canopy return).
 
 ``engine = "reference"`` runs the authors' C++ code from PyPI (``CSF``) instead, with its
 stdout silenced at the file-descriptor level and ``exportCloth=False`` (else it writes
@@ -64,17 +68,22 @@ class CsfParams(GroundParams):
     smooth_threshold: float = Field(0.3, gt=0, le=10, description="height difference (m) between neighbour cells counted as smooth")
     smooth_steps: int = Field(10, ge=0, le=200, description="cells the post-processing may grow from stuck particles")
     start_radius: float = Field(30.0, gt=0, le=500, description="each particle starts above the lowest point within this radius (m)")
+    block: int = Field(64, ge=4, le=1024, description="the cloth is simulated in blocks of this many cells of the global grid…")
+    halo: float = Field(48.0, ge=0, le=500, description="…each with this much cloth (m) around it, simulated and thrown away")
     engine: Literal["pointmill", "reference"] = Field(
         "pointmill", description="pointmill: vectorised and seam-free; reference: the authors' C++ package (not seam-free)")
     last_returns_only: bool = Field(True, description="only last (and only) returns can be ground, when return numbers are given")
 
+    def halo_cells(self) -> int:
+        return math.ceil(self.halo / self.cloth_resolution - 1e-9)
+
     def neighbourhood(self) -> float:
-        # start window and plane fill of empty cells: 2·start_radius; post-processing:
-        # smooth_steps; interpolation and margin: 8 cells. The spring steps add more in
-        # principle (see the module docstring); in practice the cloth settles within the
-        # start window, and the chunked tests check that.
+        # a particle depends on the start heights and the inverted surface within its
+        # block and halo (block − 1 + halo cells away); those depend on the lowest points
+        # within 2·start_radius (plane fill, then the start window); then the point's
+        # cell and the bilinear interpolation of the cloth: 2 cells
         r = self.cloth_resolution
-        return (2 * math.ceil(self.start_radius / r) + self.smooth_steps + 8) * r
+        return (self.block - 1 + self.halo_cells() + 2 * math.ceil(self.start_radius / r - 1e-9) + 2) * r
 
 
 PRESETS = {
@@ -111,7 +120,10 @@ def _springs(pos, nxt, movable, move):
                     jj = j + dj
                     if jj < 0 or jj >= nc:
                         continue
-                    s += pos[ii, jj]
+                    v = pos[ii, jj]
+                    if v != v:  # no particle there
+                        continue
+                    s += v
                     k += 1
             p = pos[i, j]
             nxt[i, j] = p + move * (s / k - p) if k > 0 else p
@@ -124,6 +136,10 @@ def _simulate(hv, start, iterations, accel, move, smooth, smooth_thr, smooth_ste
     pos = start.copy()
     old = start.copy()
     movable = np.ones((nr, nc), np.bool_)
+    for i in range(nr):
+        for j in range(nc):
+            if start[i, j] != start[i, j]:  # NaN start: no particle
+                movable[i, j] = False
     nxt = pos.copy()
     for _ in range(iterations):
         # Verlet step with damping 0.01 (the reference's DAMPING)
@@ -176,25 +192,68 @@ def _simulate(hv, start, iterations, accel, move, smooth, smooth_thr, smooth_ste
     return pos
 
 
-def _cloth(x, y, z, cand, p: CsfParams):
+@numba.njit(cache=True, nogil=True)
+def _simulate_blocks(hv, start, iterations, accel, move, smooth, smooth_thr, smooth_steps, substeps,
+                     row0, col0, block, halo):
+    """:func:`_simulate` on each ``block``² cells of the global grid (row0/col0: global
+    indices of row/column 0) with ``halo`` cells of cloth around it, keeping the block."""
+    nr, nc = hv.shape
+    out = np.empty_like(start)
+    for bi in range(row0 // block, (row0 + nr - 1) // block + 1):
+        r0 = max(bi * block - row0, 0)
+        r1 = min((bi + 1) * block - row0, nr)
+        w0 = max(r0 - halo, 0)
+        w1 = min(r1 + halo, nr)
+        for bj in range(col0 // block, (col0 + nc - 1) // block + 1):
+            c0 = max(bj * block - col0, 0)
+            c1 = min((bj + 1) * block - col0, nc)
+            v0 = max(c0 - halo, 0)
+            v1 = min(c1 + halo, nc)
+            core = hv[r0:r1, c0:c1]
+            if not np.isfinite(core).any():  # no surface: no point can need this block's cloth
+                out[r0:r1, c0:c1] = np.nan
+                continue
+            sub = _simulate(hv[w0:w1, v0:v1].copy(), start[w0:w1, v0:v1].copy(), iterations, accel, move,
+                            smooth, smooth_thr, smooth_steps, substeps)
+            out[r0:r1, c0:c1] = sub[r0 - w0:r1 - w0, c0 - v0:c1 - v0]
+    return out
+
+
+def _block_grid(x, y, res, origin, reach, block, halo) -> CellGrid:
+    """The cloth's grid: every block of the global grid within ``reach`` cells of the points
+    (where the start heights and the filled surface can exist), each with its whole halo, so
+    that a block's window is the same in every chunk, however far the chunk's points reach."""
+    ox, oy = float(origin[0]), float(origin[1])
+    gx = np.floor((np.asarray(x, np.float64) + ox) / res).astype(np.int64)
+    gy = np.floor((np.asarray(y, np.float64) + oy) / res).astype(np.int64)
+    c0 = (int(gx.min()) - reach) // block * block - halo
+    c1 = ((int(gx.max()) + reach) // block + 1) * block + halo
+    r0 = (int(gy.min()) - reach) // block * block - halo
+    r1 = ((int(gy.max()) + reach) // block + 1) * block + halo
+    col, row = gx - c0, gy - r0
+    return CellGrid(res, c0, r0, r1 - r0, c1 - c0, col, row, row * (c1 - c0) + col, (ox, oy))
+
+
+def _cloth(x, y, z, cand, p: CsfParams, origin=(0.0, 0.0)):
     """(grid, cloth height in *original* z) for the seam-free engine."""
     res = p.cloth_resolution
-    grid = CellGrid.of(x, y, res, pad=2)
-    zmin = grid.reduce_min(z, cand)
     reach = max(1, math.ceil(p.start_radius / res))
+    grid = _block_grid(x, y, res, origin, 2 * reach + 2, p.block, p.halo_cells())
+    zmin = grid.reduce_min(z, cand)
     zfill = fill_planar(zmin, reach)
     inv = -zfill  # inverted surface: the lowest point becomes the highest
     valid = np.isfinite(inv)
     from scipy import ndimage
 
     top = ndimage.maximum_filter(np.where(valid, inv, -np.inf), size=2 * reach + 1, mode="constant", cval=-np.inf)
-    start = np.where(np.isfinite(top), top + 0.05, np.nan)
-    start = np.where(np.isfinite(start), start, 0.0)
+    # particles only where there is a surface (the lowest points, plane-filled up to
+    # start_radius): a rule on the data, so the grid's extent does not matter
+    start = np.where(np.isfinite(top) & valid, top + 0.05, np.nan)
     hv = np.where(valid, inv, np.nan)
     accel = -0.2 * p.time_step * p.time_step
-    cloth = _simulate(hv, start, p.iterations, accel, 1.0, p.slope_smooth,
-                      p.smooth_threshold, p.smooth_steps, _SUBSTEPS[p.rigidness])
-    cloth = np.where(np.isfinite(top), -cloth, np.nan)
+    cloth = _simulate_blocks(hv, start, p.iterations, accel, 1.0, p.slope_smooth, p.smooth_threshold,
+                             p.smooth_steps, _SUBSTEPS[p.rigidness], grid.row0, grid.col0, p.block, p.halo_cells())
+    cloth = np.where(np.isfinite(start), -cloth, np.nan)
     return grid, cloth
 
 
@@ -244,7 +303,7 @@ def _reference(x, y, z, cand, p: CsfParams) -> np.ndarray:
 @register("csf", CsfParams, description="Cloth Simulation Filter: a cloth dropped on the inverted cloud",
           reference="Zhang et al. 2016, Remote Sens. 8(6):501", presets=PRESETS)
 def csf(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: CsfParams | None = None, *,
-        return_number=None, number_of_returns=None, **_ignored) -> np.ndarray:
+        return_number=None, number_of_returns=None, origin=(0.0, 0.0), **_ignored) -> np.ndarray:
     """Boolean ground mask of the points (float64 local coordinates)."""
     from .smrf import candidates
 
@@ -255,7 +314,7 @@ def csf(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: CsfParams | None = 
         return np.zeros(n, bool)
     if params.engine == "reference":
         return _reference(x, y, z, cand, params)
-    grid, cloth = _cloth(x, y, z, cand, params)
+    grid, cloth = _cloth(x, y, z, cand, params, origin)
     cz = grid.bilinear(cloth, x, y)
     with np.errstate(invalid="ignore"):
         return cand & (np.abs(z - cz) < params.class_threshold)
