@@ -73,7 +73,7 @@ def test_catalogue_extent_is_checked_when_the_area_is_omitted(cat):
 
 
 def test_points_per_chunk_are_estimated_from_the_catalogue(cat):
-    p = prepare_job(spec(cat, tile=50.0, buffer=0.0), create_output=False)
+    p = prepare_job(spec(cat, tile=50.0, buffer=0.0, allow_seams=True), create_output=False)
     est, key = p.plan.max_points()
     # every file lies inside one 50 m tile (files are 50 m tiles too), so the estimate is exact
     per_tile = {}
@@ -145,7 +145,7 @@ def test_service_estimates_points_per_chunk_at_submission(cat):
     with pytest.raises(SpecError, match="points fall in one chunk") as e:
         svc.validate(spec(cat).model_dump(mode="json"))
     assert _fields(e) == {"tile"}
-    svc.validate(spec(cat, tile=5.0, cell=1.0, buffer=0.0).model_dump(mode="json"))  # small chunks pass
+    svc.validate(spec(cat, tile=5.0, cell=1.0, buffer=0.0, allow_seams=True).model_dump(mode="json"))  # small chunks pass
 
 
 def test_service_limits_from_the_config_file(tmp_path):
