@@ -220,7 +220,7 @@ def test_served_job_stores_its_report_in_the_mosaic(tmp_path, dask_client):
                       input_roots=[str(tmp_path)], output_roots=[str(tmp_path)])
     svc = Service(s, client=dask_client, checker=lambda spec: None)  # the real prepare_job and run_chunk
     job = svc.submit({"catalog": str(tmp_path / "cat.sqlite"), "output": str(tmp_path / "served.zarr"),
-                      "crs": "EPSG:25832", "area": area, "tile": 20.0, "cell": 1.0, "buffer": 10.0})
+                      "crs": "EPSG:25832", "area": area, "tile": 20.0, "cell": 1.0, "buffer": 10.0, "allow_seams": True})
     claimed = svc.store.claim(job.id)
     assert svc.run_one(claimed) is JobState.SUCCEEDED
     stored = svc.store.get_job(job.id).report

@@ -47,7 +47,7 @@ def scene(tmp_path):
 
 def spec(root, out="m.zarr", **kw) -> JobSpec:
     d = {"catalog": str(root / "cat.sqlite"), "output": str(root / out), "crs": "EPSG:25832", "area": AREA,
-         "tile": 20.0, "cell": 1.0, "buffer": 10.0, "noise": {"enabled": False}}
+         "tile": 20.0, "cell": 1.0, "buffer": 10.0, "allow_seams": True, "noise": {"enabled": False}}
     d.update(kw)
     return JobSpec.parse(d)
 

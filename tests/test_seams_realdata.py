@@ -91,19 +91,32 @@ def run(cat, tmp, tile, **options):
     return out, len(res)
 
 
+def _open(path, name):
+    """A layer of the mosaic as xarray decodes it: base-grid layers at the root, the coarse
+    morphology layers in the ``morphology`` group."""
+    import xarray as xr
+
+    ds = xr.open_zarr(path)
+    return ds if name in ds else xr.open_zarr(path, group="morphology")
+
+
 def assert_same_mosaic(a, b, layers=LAYERS):
     import xarray as xr
 
     A, B = xr.align(xr.open_zarr(a), xr.open_zarr(b), join="inner")
     assert A.sizes["x"] >= 40 and A.sizes["y"] >= 20
     for name in layers:
-        va, vb = A[name].values.astype(np.float64), B[name].values.astype(np.float64)
+        if name not in A:  # a morphology layer
+            A2, B2 = xr.align(_open(a, name), _open(b, name), join="inner")
+            va, vb = A2[name].values.astype(np.float64), B2[name].values.astype(np.float64)
+        else:
+            va, vb = A[name].values.astype(np.float64), B[name].values.astype(np.float64)
+        na, nb = np.isnan(va), np.isnan(vb)  # flags' no-data (255) decodes as NaN
+        assert (na == nb).all(), f"{name}: {(na != nb).sum()} cells NaN in one mosaic only"
         if name in ("dtm_filled", "building_mask", "vegetation_mask"):
-            bad = int((va != vb).sum())
+            bad = int((va != vb)[~na].sum())
             assert bad == 0, f"{name}: {bad} cells differ"
             continue
-        na, nb = np.isnan(va), np.isnan(vb)
-        assert (na == nb).all(), f"{name}: {(na != nb).sum()} cells NaN in one mosaic only"
         d = np.abs(va - vb)[~na]
         assert d.size == 0 or d.max() <= 1e-3, f"{name}: {(d > 1e-3).sum()} cells differ, worst {d.max():.4f} m"
 
@@ -151,7 +164,7 @@ def test_classify_alone_equals_the_chunked_catalogue_run(tmp_path):
     from pointmill.service.job import prepare_job
     from pointmill.service.spec import JobSpec
     from pointmill.workers.ground import resolve
-    from pointmill.workers.ground.evaluate import classify_file
+    from pointmill.workers.lasfile import classify_file
     from pointmill.workers.noise import NoiseParams
     from pointmill.workers.pipeline import process_points
     from pointmill.workers.reader import read_chunk

@@ -132,6 +132,11 @@ def morphology_layers(chunk: PointChunk, layers: dict[str, np.ndarray], ctx) -> 
     bh_s, vh_s = object_rasters(sub_win, sub.x, sub.y, hag, cls, p, sub.return_number)
     morph = tile_morphology(bh_s, vh_s, win.cell, p, bm)
     out = {f"morph:{k}": v.astype(np.float32) for k, v in morph.items() if k in MORPH_LAYERS}
+    # a morphology cell with no surface data at all is unknown, not open ground
+    empty = _cells_without_data(layers["dsm"][win.tile_slice], int(round(p.cell / win.cell)))
+    if empty.any():
+        for v in out.values():
+            v[..., empty] = np.nan
     # back on the chunk's buffered window, like the other base-grid layers (NaN beyond the stage's reach)
     o = win.b - bm
     m = sub_win.shape[0]
@@ -143,6 +148,14 @@ def morphology_layers(chunk: PointChunk, layers: dict[str, np.ndarray], ctx) -> 
     out["building_mask"] = np.where(np.isnan(bh), 255, bh > 0).astype(np.uint8)
     out["vegetation_mask"] = np.where(np.isnan(vh), 255, vh > 0).astype(np.uint8)
     return out
+
+
+def _cells_without_data(dsm_tile: np.ndarray, k: int) -> np.ndarray:
+    """(m, m) mask of the morphology cells (k × k base cells each, north-up like the tile)
+    in which no base cell has a DSM value."""
+    n = dsm_tile.shape[0]
+    m = n // k
+    return ~np.isfinite(dsm_tile).reshape(m, k, m, k).any(axis=(1, 3))
 
 
 def z_above(win, dtm: np.ndarray, chunk: PointChunk) -> np.ndarray:

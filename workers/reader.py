@@ -114,11 +114,11 @@ def read_file_points(ref: FileRef, box, mosaic_crs: str, plan=None, *, cache: Fi
     """
     from pointmill.catalog.transform import apply_transform
 
-    if plan is not None and plan.noop:
-        plan = None
     if plan is None and not _same_crs(ref.crs_wkt, mosaic_crs):
         raise CRSError(f"{ref.path}: no transformation was planned from its CRS to the mosaic CRS "
                        f"(the job's context lists one per source CRS)")
+    if plan is not None and plan.noop:  # e.g. a compound CRS into its own horizontal part
+        plan = None
     try:
         nb = box if plan is None else plan.source_bounds(box)
     except CRSError as exc:
