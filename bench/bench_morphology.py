@@ -68,13 +68,12 @@ def synthetic_chunk(size: float, density: float):
 
 def context(tile: float, cell: float, buffer: float):
     from pointmill.catalog.grid import MosaicLayout, TileGrid
-    from pointmill.workers.ground import resolve
-    from pointmill.workers.noise import NoiseParams
-    from pointmill.workers.pipeline import JobContext
+    from pointmill.service.job import job_context
+    from pointmill.service.spec import JobSpec
 
-    return JobContext(output="", layout=MosaicLayout(TileGrid(tile, cell), 0, 0, 0, 0), crs_wkt="",
-                      products=("dsm", "dtm", "chm"), buffer=buffer, ground_method="smrf",
-                      ground_params=resolve("smrf"), noise_params=NoiseParams())
+    spec = JobSpec.parse({"catalog": "-", "output": "", "crs": "EPSG:25832", "tile": tile, "cell": cell,
+                          "buffer": buffer, "allow_seams": True})
+    return job_context(spec, MosaicLayout(TileGrid(tile, cell), 0, 0, 0, 0))
 
 
 def run(name, chunk, tile, mcell, cell, repeat):

@@ -7,7 +7,7 @@ an area holding no data.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Iterator
 
@@ -162,8 +162,7 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     from pyproj import CRS
 
     from pointmill.catalog.transform import plan_transform
-    from pointmill.workers.pipeline import JobContext
-    from pointmill.workers.writer import create_mosaic, mosaic_arrays, read_attrs
+    from pointmill.workers.writer import create_mosaic, read_attrs
 
     from .modes import MosaicRecord, check_mode, replace_output, spec_hash
 
@@ -242,20 +241,17 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     finally:
         catalog.close()
 
-    ground_params = spec.ground.params()
+    ctx = job_context(spec, layout, crs_wkt=crs_wkt, transforms=tuple(transforms.items()))
     mosaic_id = ""
     if create_output:
         if spec.mode == "replace" and state == "mosaic":
             replace_output(spec.output)
         elif state == "absent" and "://" not in spec.output and Path(spec.output).is_dir():
             Path(spec.output).rmdir()  # an empty folder: the mosaic takes its place
-        extra_arrays, grids, extra_attrs = [], [], {}
-        if "morphology" in spec.products:
-            from pointmill.workers.morphology_stage import morphology_arrays
-
-            extra_arrays, mgrid, extra_attrs = morphology_arrays(layout, spec.morphology_params())
-            grids = [mgrid]
-        mosaic_id = create_mosaic(spec.output, layout, crs_wkt, mosaic_arrays(layout, spec.products, extra_arrays),
+        stored = [s for s in spec.stages if s.type in spec.products]
+        grids = [g for s in stored for g in s.grids(layout)]
+        extra_attrs = {k: v for s in stored for k, v in s.mosaic_attrs(layout).items()}
+        mosaic_id = create_mosaic(spec.output, layout, crs_wkt, list(ctx.outputs),
                                   grids=grids, zarr_format=spec.zarr_format,
                                   attrs={"pointmill:spec": spec.model_dump(mode="json"), "pointmill:buffer": buffer,
                                          "pointmill:created": _now(), **extra_attrs})
@@ -268,16 +264,7 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
             mosaic_id = str(read_attrs(spec.output).get("pointmill:mosaic_id", ""))
         except Exception:  # noqa: BLE001 - no mosaic yet (planning only)
             mosaic_id = ""
-    ctx = JobContext(
-        output=spec.output, layout=layout, crs_wkt=crs_wkt, products=tuple(spec.products), buffer=buffer,
-        ground_method=spec.ground.method, ground_params=ground_params, noise_params=spec.noise_params(),
-        dsm_fill_holes=spec.dsm.fill_holes, dtm_max_edge=spec.dtm.max_edge, dtm_fill=spec.dtm.fill,
-        dtm_thin=spec.dtm.thin, dtm_max_gap=spec.dtm.max_gap, dtm_max_fill=spec.dtm.max_fill,
-        morphology_params=spec.morphology_params() if "morphology" in spec.products else None,
-        grid_dir=spec.grid_dir,
-        transforms=tuple(transforms.items()),
-        mosaic_id=mosaic_id,
-    )
+    ctx = replace(ctx, mosaic_id=mosaic_id)
     extras = {
         "layout": {"tiles": [layout.ti0, layout.tj0, layout.ti1, layout.tj1], "shape": list(layout.shape),
                    "bounds": list(layout.bounds)},
@@ -295,6 +282,16 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     for w in warnings:
         log.warning(w)
     return PreparedJob(spec, ctx, layout, plan, extras, record=record)
+
+
+def job_context(spec: JobSpec, layout: MosaicLayout, *, crs_wkt: str = "", transforms: tuple = (),
+                mosaic_id: str = ""):
+    """The worker's :class:`workers.pipeline.JobContext` of ``spec`` over ``layout``: its stages, in order."""
+    from pointmill.workers.pipeline import JobContext
+
+    return JobContext(output=spec.output, layout=layout, crs_wkt=crs_wkt, stages=tuple(spec.stages),
+                      products=tuple(spec.products), buffer=spec.effective_buffer(), grid_dir=spec.grid_dir,
+                      transforms=transforms, mosaic_id=mosaic_id)
 
 
 def _now() -> str:

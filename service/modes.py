@@ -38,7 +38,7 @@ from typing import Sequence
 import numpy as np
 
 from .machine import ChunkState
-from .spec import JobSpec, SpecError
+from .spec import SHORTHAND, JobSpec, SpecError, stages_of
 from .store import ChunkRecord, Ledger
 
 log = logging.getLogger(__name__)
@@ -99,9 +99,16 @@ def replace_output(output: str) -> None:
     log.info("replaced: deleted the old mosaic %s", output)
 
 
+_STAGE_KEYS = frozenset({"stages", "products", *SHORTHAND})
+
+
 def processing_options(spec: JobSpec) -> dict:
-    """The spec's options that decide what a tile holds, JSON-able (the record's key)."""
+    """The spec's options that decide what a tile holds, JSON-able (the record's key). The stages are
+    in their canonical form, so both spellings of one job (``[[stages]]``, or ``products`` and the
+    stage tables) are the same job."""
     d = {k: v for k, v in spec.model_dump(mode="json").items() if k not in _NOT_PROCESSING}
+    d["stages"] = [s.canonical() for s in spec.stages]
+    d["products"] = list(spec.products)
     d["buffer"] = spec.effective_buffer()
     return d
 
@@ -110,17 +117,43 @@ def spec_hash(spec: JobSpec) -> str:
     return hashlib.sha1(json.dumps(processing_options(spec), sort_keys=True, default=str).encode()).hexdigest()
 
 
+def _canonical_stages(stages) -> dict[str, dict]:
+    return {s.type: s.canonical() for s in stages}
+
+
 def option_mismatches(made: dict, spec: JobSpec, *, exclude: Sequence[str] = ("crs", "tile", "cell")
                       ) -> list[tuple[str, object, object]]:
     """(key, the mosaic's value, this job's) of every processing option that differs from ``made``
-    (a mosaic's ``pointmill:spec``); keys absent from ``made`` are not compared."""
+    (a mosaic's ``pointmill:spec``, in either spelling of the stages); keys absent from ``made`` are
+    not compared. A stage whose options differ is named by its type, with the options that differ."""
     now = spec.model_dump(mode="json")
     out = []
     for key in sorted(set(made) | set(now)):
-        if key in _NOT_PROCESSING or key in exclude or key not in made:
+        if key in _NOT_PROCESSING or key in exclude or key not in made or key in _STAGE_KEYS:
             continue
         if made.get(key) != now.get(key):
             out.append((key, made.get(key), now.get(key)))
+    if not _STAGE_KEYS & set(made):
+        return out
+    try:
+        was_stages, was_products = stages_of(made)
+    except SpecError as exc:
+        return out + [("stages", f"options that are no longer valid ({exc.errors[0][0]}: {exc.errors[0][1]})",
+                       [s.canonical() for s in spec.stages])]
+    was, cur = _canonical_stages(was_stages), _canonical_stages(spec.stages)
+    for t in list(dict.fromkeys([*was, *cur])):
+        a, b = was.get(t), cur.get(t)
+        if a == b:
+            continue
+        if a is None or b is None:
+            out.append((t, "no such stage" if a is None else a, "no such stage" if b is None else b))
+            continue
+        keys = [k for k in dict.fromkeys([*a, *b]) if a.get(k) != b.get(k)]
+        out.append((t, {k: a.get(k) for k in keys}, {k: b.get(k) for k in keys}))
+    if not out and list(was) != list(cur):
+        out.append(("stages", list(was), list(cur)))
+    if list(was_products) != list(spec.products):
+        out.append(("products", list(was_products), list(spec.products)))
     return out
 
 

@@ -7,14 +7,15 @@ from __future__ import annotations
 import math
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from pointmill.catalog.errors import OptionError, PointmillError
 
 BASE_PRODUCTS = ("dsm", "dtm", "chm")
-KNOWN_PRODUCTS = BASE_PRODUCTS + ("morphology",)
+KNOWN_PRODUCTS = BASE_PRODUCTS + ("morphology",)  # the builtin stages that store layers
+SHORTHAND = ("noise", "ground", "dsm", "dtm", "morphology")  # [table] = that stage's options
 
 
 class SpecError(PointmillError, ValueError):
@@ -30,70 +31,6 @@ class SpecError(PointmillError, ValueError):
 
 class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
-
-
-class GroundSpec(BaseModel):
-    """``[ground]``: ``method``, optional ``preset``, and any parameter of that method inline."""
-
-    model_config = ConfigDict(extra="allow")
-    method: str = "smrf"
-    preset: str | None = None
-
-    @model_validator(mode="after")
-    def _check(self):
-        self.params()  # raises OptionError (a ValueError) naming the parameter
-        return self
-
-    def overrides(self) -> dict[str, Any]:
-        return dict(self.model_extra or {})
-
-    def params(self):
-        from pointmill.workers.ground import resolve
-
-        return resolve(self.method, self.preset, self.overrides())
-
-
-class DsmSpec(_Strict):
-    """``[dsm]``: the highest point per cell; holes up to ``fill_holes`` cells wide are filled."""
-
-    fill_holes: int = Field(3, ge=0, le=50, description="widest hole (in cells) filled from its neighbours")
-
-
-class DtmSpec(_Strict):
-    """``[dtm]``: linear interpolation in a Delaunay TIN of the ground points.
-
-    A cell is interpolated inside a triangle whose circumscribed circle (which holds no
-    ground point) is at most ``max_gap`` across; other cells within ``max_fill`` of a ground
-    point (within ``max_gap``, for cells that hold returns) take the nearest one's height
-    and are flagged in ``dtm_filled``; the rest are NaN. Both rules are local, so the DTM
-    is the same in every tiling.
-    """
-
-    max_gap: float = Field(50.0, gt=0, le=1000, description=(
-        "widest gap in the ground (m) the TIN interpolates across: only triangles whose circumcircle is at "
-        "most this wide are used (so the DTM at a cell depends only on the ground within max_gap of it)"))
-    max_edge: float | None = Field(None, gt=0, description="also drop triangles with an edge longer than this (m)")
-    max_fill: float = Field(10.0, ge=0, le=1000, description=(
-        "other cells within this distance (m) of a ground point take the nearest one's height (flagged in "
-        "dtm_filled; cells that hold returns, such as a wide roof, within max_gap); further out the DTM is NaN"))
-    fill: Literal["nearest", "none"] = Field(
-        "nearest", description="cells outside the kept triangles: nearest ground value within max_fill, or left NaN")
-    thin: float = Field(1.0, ge=0, le=1, description=(
-        "keep at most one ground point per square of thin × cell (the one nearest its centre) in the TIN; "
-        "0 keeps every ground point"))
-
-    @field_validator("thin")
-    @classmethod
-    def _thin(cls, v):
-        if v > 0 and abs(1 / v - round(1 / v)) > 1e-9:
-            raise ValueError("thin must be 0 or 1/k for a whole k (1, 0.5, 0.25...), so squares tile the cell")
-        return v
-
-    def reach(self, cell: float) -> float:
-        """How far (m) a DTM cell depends on the ground points."""
-        from pointmill.workers.raster import dtm_reach
-
-        return dtm_reach(self.max_gap, self.max_fill, cell, self.thin)
 
 
 class HelmertSpec(_Strict):
@@ -127,6 +64,43 @@ class HelmertSpec(_Strict):
 
     def params(self) -> dict:
         return self.model_dump(exclude={"source"})
+
+
+def _stage_item(v):
+    from pointmill.workers.stages import make_stage
+
+    return make_stage(v)
+
+
+StageItem = Annotated[Any, BeforeValidator(_stage_item)]
+
+
+def shorthand_stages(products, tables: dict) -> list:
+    """The stages ``products`` need, in pipeline order, with the options of ``tables`` (``{type: Stage}``):
+    noise (unless disabled), the ground filter when a DTM is needed, the DSM and the DTM when a product
+    needs them, then the CHM, morphology and any other product stage (with its defaults)."""
+    from pointmill.workers.stages import make_stage
+
+    want = set(products)
+    need_dsm = bool({"dsm", "chm", "morphology"} & want)
+    need_dtm = bool({"dtm", "chm", "morphology"} & want)
+
+    def get(t):
+        return tables.get(t) or make_stage({"type": t})
+
+    out = [get("noise")]
+    if need_dtm:
+        out.append(get("ground"))
+    if need_dsm:
+        out.append(get("dsm"))
+    if need_dtm:
+        out.append(get("dtm"))
+    if "chm" in want:
+        out.append(get("chm"))
+    if "morphology" in want:
+        out.append(get("morphology"))
+    out.extend(make_stage({"type": p}) for p in products if p not in KNOWN_PRODUCTS)
+    return out
 
 
 MAX_DEPTH = 32  # nesting of a job spec (tables, lists); a real one is 4 deep
@@ -236,17 +210,23 @@ class JobSpec(_Strict):
     allow_seams: bool = Field(False, description=(
         "accept a buffer smaller than the stages need (faster; chunks may then differ from a single run "
         "near their edges)"))
-    products: list[str] = Field(default_factory=lambda: list(BASE_PRODUCTS))
+    products: list[str] | None = Field(None, description=(
+        "the stages whose layers the mosaic stores (dsm, dtm, chm, morphology); default: dsm, dtm, chm, or with "
+        "[[stages]] every stage that has layers"))
+    stages: list[StageItem] | None = Field(None, description=(
+        "the stages in order, PDAL-style: [[stages]] type = 'ground' method = 'smrf' ...; default: the stages "
+        "the products need, with the options of the [noise], [ground], [dsm], [dtm] and [morphology] tables"))
     mode: Literal["full", "resume", "incremental", "replace"] = Field("full", description=(
         "full: write a new mosaic (refused when the output exists); resume: finish the mosaic, skipping tiles it "
         "holds as done from the same inputs and options; incremental: recompute the tiles changed since a scan; "
         "replace: delete the existing mosaic and write it anew"))
     changed_since: int | None = Field(None, description="scan id for mode = incremental")
-    ground: GroundSpec = Field(default_factory=GroundSpec)
-    noise: dict[str, Any] = Field(default_factory=dict)
-    dsm: DsmSpec = Field(default_factory=DsmSpec)
-    dtm: DtmSpec = Field(default_factory=DtmSpec)
-    morphology: dict[str, Any] = Field(default_factory=dict)
+    # shorthand: a table of one stage's options (normalised into ``stages``, which is what is stored)
+    ground: Any = Field(None, exclude=True, description="[ground]: the ground stage's method, preset, parameters")
+    noise: Any = Field(None, exclude=True, description="[noise]: the noise stage's options")
+    dsm: Any = Field(None, exclude=True, description="[dsm]: the DSM stage's options")
+    dtm: Any = Field(None, exclude=True, description="[dtm]: the DTM stage's options")
+    morphology: Any = Field(None, exclude=True, description="[morphology]: the morphology stage's options")
     grid_dir: str | None = Field(None, description="folder of PROJ grids (geoids) to use")
     helmert: list[HelmertSpec] = Field(default_factory=list,
                                        description="user Helmert transformations, per source CRS")
@@ -335,83 +315,126 @@ class JobSpec(_Strict):
     @field_validator("products")
     @classmethod
     def _products(cls, v):
-        bad = [p for p in v if p not in KNOWN_PRODUCTS]
+        if v is None:
+            return v
+        from pointmill.workers.stages.registry import product_types
+
+        known = product_types()
+        bad = [p for p in v if p not in known]
         if bad:
-            raise ValueError(f"unknown product(s) {bad}; known: {list(KNOWN_PRODUCTS)}")
+            raise ValueError(f"unknown product(s) {bad}; known: {known}")
         if not v:
             raise ValueError("no products requested")
         return list(dict.fromkeys(v))
 
-    @field_validator("noise")
+    @field_validator("ground", "dsm", "dtm")
     @classmethod
-    def _noise(cls, v):
-        from pointmill.workers.noise import NoiseParams
+    def _table(cls, v, info):
+        """A shorthand table: that stage, validated (errors name ``ground.slope``, ``dtm.thin``)."""
+        if v is None:
+            return v
+        if not isinstance(v, dict):
+            raise ValueError(f"[{info.field_name}] is a table of the {info.field_name} stage's options")
+        from pointmill.workers.stages import make_stage
+
+        return make_stage({**v, "type": info.field_name})
+
+    @field_validator("noise", "morphology")
+    @classmethod
+    def _table_one_error(cls, v, info):
+        """As :meth:`_table`, reporting its first bad option under the table's name (``noise``)."""
+        if v is None:
+            return v
+        if not isinstance(v, dict):
+            raise ValueError(f"[{info.field_name}] is a table of the {info.field_name} stage's options")
+        from pointmill.workers.stages import make_stage
 
         try:
-            NoiseParams(**v)
+            return make_stage({**v, "type": info.field_name})
         except ValidationError as exc:
             err = exc.errors()[0]
             raise ValueError(f"{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
-        return v
 
-    @field_validator("morphology")
-    @classmethod
-    def _morphology(cls, v):
-        from pointmill.workers.morphology import MorphologyParams
+    @model_validator(mode="after")
+    def _normalise(self):
+        """Both spellings of the stages, as one list: ``stages`` given, or made from ``products`` and the tables."""
+        from pointmill.workers.stages import order_problems, stage_class
 
-        try:
-            MorphologyParams(**v)
-        except ValidationError as exc:
-            err = exc.errors()[0]
-            raise ValueError(f"{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
-        return v
+        tables = {t: getattr(self, t) for t in SHORTHAND if getattr(self, t) is not None}
+        if self.stages is not None:
+            if tables:
+                t = next(iter(tables))
+                raise OptionError(t, f"[{t}] is shorthand for a stage: with [[stages]], give its options in its "
+                                     f"[[stages]] entry (type = '{t}')")
+            stages = list(self.stages)
+            problems = order_problems(stages)
+            if problems:
+                raise OptionError("stages", "; ".join(problems))
+            types = [s.type for s in stages]
+            storing = [t for t in types if stage_class(t).stores_layers()]
+            if self.products is None:
+                if not storing:
+                    raise OptionError("stages", f"none of the stages {types} writes a layer")
+                products = storing
+            else:
+                bad = [p for p in self.products if p not in types]
+                if bad:
+                    raise OptionError("products", f"{bad} {'is' if len(bad) == 1 else 'are'} not among the stages "
+                                                  f"{types}")
+                products = list(self.products)
+        else:
+            products = list(self.products) if self.products is not None else list(BASE_PRODUCTS)
+            stages = shorthand_stages(products, tables)
+            problems = order_problems(stages)
+            if problems:
+                raise OptionError("products", "; ".join(problems))
+        stages = [s for s in stages if getattr(s, "enabled", True)]  # a disabled stage is no stage
+        self.stages = stages
+        self.products = [s.type for s in stages if s.type in products]  # in stage order
+        for t in SHORTHAND:
+            setattr(self, t, self.stage(t))
+        return self
 
     @model_validator(mode="after")
     def _grid(self):
         n = self.tile / self.cell
         if not (math.isfinite(n) and n >= 1 - 1e-9) or abs(n - round(n)) > 1e-9 * max(1.0, n):
             raise ValueError(f"tile ({self.tile} m) must be a whole multiple of cell ({self.cell} m)")
-        if "morphology" in self.products:
-            self.morphology_params().check_grid(self.tile, self.cell)  # OptionError names morphology.cell
+        for stage in self.stages:
+            stage.check_grid(self.tile, self.cell)  # OptionError names the option (morphology.cell)
         return self
 
     # -- derived values -------------------------------------------------------------
-    def noise_params(self):
-        from pointmill.workers.noise import NoiseParams
+    def stage(self, type_: str):
+        """This job's stage of ``type_`` (a :class:`workers.stages.Stage`), or None."""
+        return next((s for s in self.stages or () if s.type == type_), None)
 
-        return NoiseParams(**self.noise)
+    def noise_params(self):
+        """The noise stage (disabled when the job has none)."""
+        from pointmill.workers.stages import make_stage
+
+        return self.stage("noise") or make_stage({"type": "noise", "enabled": False})
 
     def morphology_params(self):
-        from pointmill.workers.morphology import MorphologyParams
+        """The morphology stage (its defaults when the job has none)."""
+        from pointmill.workers.stages import make_stage
 
-        return MorphologyParams(**self.morphology)
+        return self.stage("morphology") or make_stage({"type": "morphology"})
 
     def stage_reaches(self) -> dict[str, float]:
-        """How far (m, in x and in y) each stage's result depends on its input points.
+        """How far (m, in x and in y) each stage's result depends on its input (``neighbourhood()``).
 
-        The stages chain: the ground filter reads the noise verdicts, the DTM the ground
-        classes, the morphology stage the DTM; so the chunk must hold the noise stage's
-        reach beyond the ground filter's, and so on.
+        The stages chain (:mod:`workers.stages.plan`): the ground filter reads the noise
+        verdicts, the DTM the ground classes, the morphology stage the DTM; so the chunk must
+        hold the noise stage's reach beyond the ground filter's, and so on.
         """
-        from pointmill.workers.raster import dsm_reach
-
-        want_dtm = bool({"dtm", "chm", "morphology"} & set(self.products))
-        out = {
-            "noise": self.noise_params().neighbourhood(),
-            "ground": self.ground.params().neighbourhood(),
-            "dsm": dsm_reach(self.dsm.fill_holes, self.cell),
-            "dtm": self.dtm.reach(self.cell) if want_dtm else 0.0,
-        }
-        if "morphology" in self.products:
-            out["morphology"] = self.morphology_params().neighbourhood(self.cell) + 3 * self.cell
-        return out
+        return {s.type: s.neighbourhood(self.cell) for s in self.stages}
 
     def required_buffer(self) -> float:
         """The smallest buffer with which every chunk equals a single run (whole cells)."""
-        r = self.stage_reaches()
-        morph = r.get("morphology", 0.0)
-        need = r["noise"] + max(r["dsm"], r["ground"] + r["dtm"] if r["dtm"] else 0.0) + morph
-        return math.ceil(need / self.cell - 1e-9) * self.cell
+        from pointmill.workers.stages import required_buffer
+
+        return required_buffer(self.stages, self.cell)
 
     def derived_buffer(self) -> float:
         """The default buffer: what the stages need."""
@@ -466,6 +489,15 @@ class JobSpec(_Strict):
             raise SpecError([("<spec>", f"a number is out of range: {exc}")], source) from None
 
 
+def stages_of(data: dict) -> tuple[list, list[str]]:
+    """The normalised stages and products of a spec's table (either spelling; e.g. a mosaic's stored
+    ``pointmill:spec``); raises :class:`SpecError` when they are not valid."""
+    keys = {k: data[k] for k in ("stages", "products", *SHORTHAND) if data.get(k) is not None}
+    grid = {k: data[k] for k in ("tile", "cell") if k in data}
+    spec = JobSpec.parse({"catalog": "-", "output": "-", "crs": "EPSG:3857", **grid, **keys})
+    return list(spec.stages), list(spec.products)
+
+
 def errors_of(exc: ValidationError) -> list[tuple[str, str]]:
     out = []
     for err in exc.errors():
@@ -478,3 +510,8 @@ def errors_of(exc: ValidationError) -> list[tuple[str, str]]:
             loc, msg = ctx.field, ctx.message
         out.append((loc, msg))
     return out
+
+
+# the [dsm] and [dtm] tables' models are the stages themselves
+from pointmill.workers.stages.dsm import DsmStage as DsmSpec  # noqa: E402
+from pointmill.workers.stages.dtm import DtmStage as DtmSpec  # noqa: E402

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from pointmill.catalog.grid import MosaicLayout, TileGrid
+from pointmill.service.job import job_context
 from pointmill.service.spec import JobSpec
 from pointmill.testing.synthetic import make_scene, sample_points
 from pointmill.workers.chunk import PointChunk
@@ -60,11 +61,7 @@ def cloud():
 
 
 def _context(spec: JobSpec, layout: MosaicLayout) -> JobContext:
-    return JobContext(
-        output="", layout=layout, crs_wkt="", products=tuple(spec.products), buffer=spec.effective_buffer(),
-        ground_method=spec.ground.method, ground_params=spec.ground.params(), noise_params=spec.noise_params(),
-        dsm_fill_holes=spec.dsm.fill_holes, dtm_max_edge=spec.dtm.max_edge, dtm_fill=spec.dtm.fill,
-        dtm_thin=spec.dtm.thin, dtm_max_gap=spec.dtm.max_gap, dtm_max_fill=spec.dtm.max_fill)
+    return job_context(spec, layout)
 
 
 def mosaic(pts, tile: float, cell: float = 1.0, **options):

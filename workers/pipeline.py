@@ -12,8 +12,8 @@ import logging
 import os
 import socket
 import time
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from functools import cached_property
 
 import numpy as np
 
@@ -21,32 +21,28 @@ from pointmill.catalog.grid import MosaicLayout
 from pointmill.catalog.plan import ChunkTask
 
 from . import raster
-from .chunk import CLASS_GROUND, CLASS_NOISE, PointChunk
+from .chunk import PointChunk
 from .reader import read_chunk
-from .writer import DTM_FILLED, MosaicWriter
+from .stages import Layer, Stage, stage_windows
+from .writer import MosaicWriter
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class JobContext:
-    """What a worker needs to process any chunk of one job. Picklable."""
+    """What a worker needs to process any chunk of one job. Picklable.
+
+    ``stages`` run in order (:class:`workers.stages.Stage`); the layers of the stage types in
+    ``products`` are written into the mosaic.
+    """
 
     output: str
     layout: MosaicLayout
     crs_wkt: str
+    stages: tuple[Stage, ...]
     products: tuple[str, ...]
     buffer: float
-    ground_method: str
-    ground_params: Any
-    noise_params: Any
-    dsm_fill_holes: int = 3
-    dtm_max_edge: float | None = None
-    dtm_fill: str = "nearest"
-    dtm_thin: float = 0.0
-    dtm_max_gap: float = 50.0
-    dtm_max_fill: float = 10.0
-    morphology_params: Any = None
     grid_dir: str | None = None
     # ((source CRS WKT, catalog.transform.TransformPlan), ...): the operation chosen for each source CRS
     # when the job was prepared (PROJ's choice as a pipeline string, or the user's Helmert); workers
@@ -58,11 +54,24 @@ class JobContext:
     def window(self) -> raster.RasterWindow:
         return raster.RasterWindow(self.layout.grid.tile, self.layout.grid.cell, self.buffer)
 
-    def dtm_margin(self) -> float:
-        """Metres beyond the tile where the DTM is needed (the morphology stage's reach)."""
-        if "morphology" in self.products:
-            return self.morphology_params.neighbourhood(self.layout.grid.cell) + 3 * self.layout.grid.cell
-        return 0.0
+    @cached_property
+    def stage_windows(self) -> tuple[tuple[float, float], ...]:
+        """Per stage, (final, margin): see :func:`workers.stages.stage_windows`."""
+        return tuple(stage_windows(self.stages, self.layout.grid.cell, self.buffer))
+
+    @cached_property
+    def outputs(self) -> tuple[Layer, ...]:
+        """The layers the mosaic stores: those of the stages in ``products``, in stage order."""
+        return tuple(a for s in self.stages if s.type in self.products for a in s.outputs(self.layout))
+
+    def stage(self, type_: str) -> Stage | None:
+        """This job's stage of ``type_``, or None."""
+        return next((s for s in self.stages if s.type == type_), None)
+
+    @property
+    def ground_method(self) -> str | None:
+        g = self.stage("ground")
+        return g.method if g is not None else None
 
 
 @dataclass
@@ -88,105 +97,41 @@ class ChunkProducts:
     timings: dict[str, float]
 
 
-def _near_tile(chunk: PointChunk, reach: float) -> np.ndarray:
-    """Mask of the points within ``reach`` m of the tile (in x and in y)."""
-    x0, y0, x1, y1 = chunk.local_tile_bounds
-    return (chunk.x >= x0 - reach) & (chunk.x <= x1 + reach) & (chunk.y >= y0 - reach) & (chunk.y <= y1 + reach)
-
-
 def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     """Every stage between reading and writing, on an in-memory chunk (pure: no I/O).
 
-    Each stage sees the points that can matter to the next: the noise stage all of them,
-    the ground filter those within ``buffer − noise reach`` of the tile (further out the
-    noise verdicts are not final), the DTM the ground points within its own reach of the
-    cells it computes.
+    The stages run in the job's order, each given the chunk's window with how far beyond
+    the tile its inputs are final and how far later stages need its results
+    (:func:`workers.stages.stage_windows`): the ground filter sees the points within
+    ``buffer − noise reach`` of the tile, the DTM covers the tile plus what morphology needs.
     """
-    from dataclasses import replace
-
-    from pointmill.workers.ground import classify_ground
-    from pointmill.workers.noise import classify_noise
-
     t = {}
     win = replace(ctx.window, origin=tuple(chunk.origin))
-    tic = time.perf_counter()
-    cls = chunk.classification.copy()
-    noise_params = ctx.noise_params
-    if len(chunk) and getattr(noise_params, "enabled", True):
-        noise = classify_noise(chunk.x, chunk.y, chunk.z, noise_params, origin=chunk.origin)
-        cls[noise] = CLASS_NOISE
-    t["noise"] = time.perf_counter() - tic
-
-    tic = time.perf_counter()
-    valid = cls != CLASS_NOISE
-    ground = np.zeros(len(chunk), bool)
-    n_reach = noise_params.neighbourhood() if getattr(noise_params, "enabled", True) else 0.0
-    usable = valid & _near_tile(chunk, ctx.buffer - n_reach) if ctx.buffer - n_reach > 0 else valid
-    if usable.any():  # a rule on the chunk's point count would not be local
-        g = classify_ground(chunk.x[usable], chunk.y[usable], chunk.z[usable], ctx.ground_method, ctx.ground_params,
-                            classification=chunk.classification[usable], return_number=chunk.return_number[usable],
-                            number_of_returns=chunk.number_of_returns[usable], origin=chunk.origin)
-        ground[np.nonzero(usable)[0][g]] = True
-    cls[ground] = CLASS_GROUND
-    cls[valid & ~ground & (cls == CLASS_GROUND)] = 1  # a file's ground the filter rejected
-    t["ground"] = time.perf_counter() - tic
-
     layers: dict[str, np.ndarray] = {}
-    tic = time.perf_counter()
-    want_dsm = bool({"dsm", "chm", "morphology"} & set(ctx.products))
-    want_dtm = bool({"dtm", "chm", "morphology"} & set(ctx.products))
-    top = None
-    if want_dsm or want_dtm:
-        top = raster.highest(win, chunk.x[valid], chunk.y[valid], chunk.z[valid])
-    if want_dsm:
-        layers["dsm"] = raster.fill_small_holes(top, ctx.dsm_fill_holes)
-    t["dsm"] = time.perf_counter() - tic
-    tic = time.perf_counter()
-    if want_dtm:
-        # only the tile is interpolated, unless the morphology stage needs heights above
-        # ground across the buffer; cells with returns are filled as far as max_gap
-        d = raster.dtm(win, chunk.x[ground], chunk.y[ground], chunk.z[ground], max_gap=ctx.dtm_max_gap,
-                       max_edge=ctx.dtm_max_edge, max_fill=ctx.dtm_max_fill, fill=ctx.dtm_fill,
-                       margin=ctx.dtm_margin(), thin=ctx.dtm_thin, data=np.isfinite(top))
-        layers["dtm"] = d.z
-        layers[DTM_FILLED] = d.flag
-    t["dtm"] = time.perf_counter() - tic
-    if want_dsm and want_dtm:
-        layers["chm"] = raster.chm(layers["dsm"], layers["dtm"])
-    out = PointChunk(chunk.x, chunk.y, chunk.z, cls, chunk.return_number, chunk.number_of_returns,
-                     chunk.origin, chunk.bounds, chunk.tile_bounds, chunk.crs_wkt, chunk.extra)
-    if "morphology" in ctx.products:
+    for stage, (final, margin) in zip(ctx.stages, ctx.stage_windows):
         tic = time.perf_counter()
-        from .morphology_stage import morphology_layers
-
-        layers.update(morphology_layers(out, layers, ctx))
-        t["morphology"] = time.perf_counter() - tic
-    return ChunkProducts(out, layers, t)
-
-
-_UINT8_LAYERS = {DTM_FILLED, "building_mask", "vegetation_mask"}
-_MORPH_BASE = {"building_height", "building_mask", "vegetation_mask"}
+        chunk, layers = stage(chunk, layers, replace(win, final=final, margin=margin))
+        t[stage.type] = time.perf_counter() - tic
+    return ChunkProducts(chunk, layers, t)
 
 
 def crop_tile(ctx: JobContext, layers: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The tile proper of each buffered base-grid layer the mosaic stores, in its dtype."""
+    """The tile proper of each layer the mosaic stores, in its dtype (a layer a stage did not make: its fill)."""
     rs, cs = ctx.window.tile_slice
-    wanted = set(ctx.products)
-    if "dtm" in wanted:
-        wanted.add(DTM_FILLED)
-    if "morphology" in wanted:
-        wanted |= _MORPH_BASE
     out = {}
-    for name, arr in layers.items():
-        if name.startswith("morph:"):
-            if "morphology" in wanted:
-                out[name[len("morph:"):]] = arr  # already on the tile's morphology grid
-            continue
-        if name not in wanted:
-            continue
-        tile = arr[..., rs, cs]
-        out[name] = tile.astype(np.uint8 if name in _UINT8_LAYERS else np.float32)
+    for a in ctx.outputs:
+        arr = layers.get(a.name)
+        if arr is None:
+            out[a.name] = _filled(a, a.chunk_per_tile)
+        elif a.grid == "base":
+            out[a.name] = arr[..., rs, cs].astype(a.dtype)
+        else:  # already the tile's cells of its own grid
+            out[a.name] = arr.astype(a.dtype, copy=False)
     return out
+
+
+def _filled(a: Layer, shape) -> np.ndarray:
+    return np.full(shape, a.fill, np.dtype(a.dtype))
 
 
 _writers: dict[tuple, MosaicWriter] = {}  # per process: (output, mosaic id, layout) -> writer
@@ -229,12 +174,8 @@ def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
 
 
 def _empty_layers(ctx: JobContext) -> dict[str, np.ndarray]:
+    """What the stages' layers hold for a chunk without points: their fill, over the buffered
+    window for base-grid layers, over the tile for the others."""
     shape = ctx.window.shape
-    layers = {p: np.full(shape, np.nan) for p in ("dsm", "dtm", "chm") if p in ctx.products}
-    if "dtm" in ctx.products:
-        layers[DTM_FILLED] = np.full(shape, 255, np.uint8)
-    if "morphology" in ctx.products:
-        from .morphology_stage import empty_morphology_layers
-
-        layers.update(empty_morphology_layers(ctx))
-    return layers
+    return {a.name: _filled(a, (a.chunk_per_tile[:-2] + shape) if a.grid == "base" else a.chunk_per_tile)
+            for a in ctx.outputs}

@@ -21,12 +21,19 @@ from scipy import ndimage
 
 @dataclass(frozen=True)
 class RasterWindow:
-    """The buffered raster grid of one chunk, in local coordinates."""
+    """The buffered raster grid of one chunk, in local coordinates.
+
+    A stage is given the chunk's window with ``final`` (how far, in metres beyond the tile,
+    its inputs are final: the buffer less the reach of the stages before it; None: the whole
+    buffer) and ``margin`` (how far beyond the tile later stages need its results).
+    """
 
     tile: float
     cell: float
     buffer: float
     origin: tuple[float, float] = (0.0, 0.0)  # absolute south-west corner of the tile
+    final: float | None = None
+    margin: float = 0.0
 
     @property
     def n(self) -> int:

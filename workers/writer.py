@@ -25,7 +25,6 @@ from __future__ import annotations
 import asyncio
 import json
 import uuid
-from dataclasses import dataclass, field
 
 import numpy as np
 import zarr
@@ -39,41 +38,19 @@ from pointmill.catalog.errors import PointmillError
 from pointmill.catalog.grid import MosaicLayout
 
 from .overviews import level_shapes, parse_reduction
+from .stages.base import Grid, Layer
 from .store import MosaicStore, open_store
 
-BASE_LAYERS = {
-    "dsm": ("Digital surface model: highest return per cell, small holes filled", "m", "max"),
-    "dtm": ("Digital terrain model: linear TIN of the ground points", "m", "mean"),
-    "chm": ("Canopy height model: DSM - DTM, clamped at 0", "m", "max"),
-}
-DTM_FILLED = "dtm_filled"
 ZARR_FORMATS = (2, 3)
 DEFAULT_ZARR_FORMAT = 2
 GRID_GROUPS = {"base": "", "morphology": "morphology"}
 FORMAT_VERSION = 2  # of the pointmill layout (1: flat Zarr v3 group, before overviews)
 
 
-@dataclass(frozen=True)
-class ArraySpec:
-    name: str
-    dims: tuple[str, ...]
-    dtype: str
-    fill: float | int
-    chunk_per_tile: tuple[int, ...]
-    attrs: dict = field(default_factory=dict)
-    grid: str = "base"
-    reduction: str = "mean"  # overview reduction (workers.overviews)
-
-
-@dataclass(frozen=True)
-class GridSpec:
-    """A grid of the mosaic other than the base grid: its cell and the coordinates of extra dims."""
-
-    name: str
-    cell: float
-    chunk: int  # cells per chunk side (one tile)
-    extra_coords: dict = field(default_factory=dict)  # dim -> (values, attrs)
-    attrs: dict = field(default_factory=dict)
+# what a stage declares of each array it writes (name, dims, dtype, fill, chunk, attributes, grid,
+# overview reduction) and of each extra grid: the declarations live with the stages
+ArraySpec = Layer
+GridSpec = Grid
 
 
 def _crs_attrs(crs_wkt: str) -> dict:
@@ -89,18 +66,10 @@ def _crs_attrs(crs_wkt: str) -> dict:
 
 
 def mosaic_arrays(layout: MosaicLayout, products, extra: list[ArraySpec] | None = None) -> list[ArraySpec]:
-    n = layout.grid.cells_per_tile
-    out = []
-    for p in products:
-        if p in BASE_LAYERS:
-            desc, units, red = BASE_LAYERS[p]
-            out.append(ArraySpec(p, ("y", "x"), "float32", np.nan, (n, n), {"long_name": desc, "units": units},
-                                 reduction=red))
-    if "dtm" in products:
-        out.append(ArraySpec(DTM_FILLED, ("y", "x"), "uint8", 255, (n, n), {
-            "long_name": "1 where the DTM value was filled (no ground nearby: outside the TIN or past max_edge), "
-                         "0 where interpolated in the TIN, 255 where no data",
-            "flag_values": [0, 1], "flag_meanings": "interpolated filled"}, reduction="mode"))
+    """The layers of ``products`` as their stages declare them (default options), then ``extra``."""
+    from .stages import stage_class
+
+    out = [a for p in products for a in stage_class(p)().outputs(layout)]
     out.extend(extra or [])
     return out
 
