@@ -21,126 +21,13 @@ opening to radius R costs R unit erosions plus the dilations, all in one fused k
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import numba
 import numpy as np
 
+from ..grids import CellGrid  # noqa: F401 - the filters' grids
+
 SQRT2M1 = math.sqrt(2.0) - 1.0
-
-
-@dataclass
-class CellGrid:
-    """Point → cell binning of a point set at ``cell`` metres, globally aligned.
-
-    ``col0``/``row0`` are the global cell indices (floor(X / cell), X = x + origin x) of
-    column/row 0; row index grows northwards (internal rasters, not the north-up output
-    rasters).
-    """
-
-    cell: float
-    col0: int
-    row0: int
-    nrows: int
-    ncols: int
-    col: np.ndarray  # per point, int64
-    row: np.ndarray
-    flat: np.ndarray  # per point, row * ncols + col
-    origin: tuple[float, float] = (0.0, 0.0)
-
-    @classmethod
-    def of(cls, x: np.ndarray, y: np.ndarray, cell: float, pad: int = 1, origin=(0.0, 0.0)) -> "CellGrid":
-        """The points' bounding box of cells plus ``pad`` cells on every side. Operations on
-        the grid treat an empty cell as no data, the same as a cell outside the grid, so the
-        result does not depend on the extent (which follows the chunk's points)."""
-        ox, oy = float(origin[0]), float(origin[1])
-        gx = np.floor((np.asarray(x, np.float64) + ox) / cell).astype(np.int64)
-        gy = np.floor((np.asarray(y, np.float64) + oy) / cell).astype(np.int64)
-        if len(x):
-            c0, r0 = int(gx.min()) - pad, int(gy.min()) - pad
-            nc, nr = int(gx.max()) - c0 + 1 + pad, int(gy.max()) - r0 + 1 + pad
-        else:
-            c0 = r0 = 0
-            nc = nr = 1
-        col = gx - c0
-        row = gy - r0
-        return cls(cell, c0, r0, nr, nc, col, row, row * nc + col, (ox, oy))
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return (self.nrows, self.ncols)
-
-    def reduce_min(self, z: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-        """Lowest z per cell (NaN where the cell holds no point, or no point of ``mask``)."""
-        out = np.full(self.nrows * self.ncols, np.inf)
-        if mask is None:
-            np.minimum.at(out, self.flat, z)
-        else:
-            np.minimum.at(out, self.flat[mask], z[mask])
-        out[np.isinf(out)] = np.nan
-        return out.reshape(self.shape)
-
-    def reduce_max(self, z: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
-        out = np.full(self.nrows * self.ncols, -np.inf)
-        if mask is None:
-            np.maximum.at(out, self.flat, z)
-        else:
-            np.maximum.at(out, self.flat[mask], z[mask])
-        out[np.isinf(out)] = np.nan
-        return out.reshape(self.shape)
-
-    def at_points(self, grid: np.ndarray) -> np.ndarray:
-        """Value of the cell holding each point."""
-        return grid.reshape(-1)[self.flat]
-
-    def bilinear(self, grid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Bilinear interpolation between cell centres; NaN cells are left out and the
-        remaining weights renormalised (NaN only if all four are NaN)."""
-        return _bilinear(np.ascontiguousarray(grid, np.float64), np.asarray(x, np.float64),
-                         np.asarray(y, np.float64), self.cell, float(self.col0), float(self.row0),
-                         self.origin[0], self.origin[1])
-
-
-@numba.njit(cache=True, nogil=True)
-def _bilinear(grid, x, y, cell, col0, row0, ox, oy):
-    nr, nc = grid.shape
-    n = x.shape[0]
-    out = np.empty(n)
-    for k in range(n):
-        fx = (x[k] + ox) / cell - 0.5 - col0  # from absolute coordinates: the same in every chunk
-        fy = (y[k] + oy) / cell - 0.5 - row0
-        j = int(np.floor(fx))
-        i = int(np.floor(fy))
-        tx = fx - j
-        ty = fy - i
-        j0 = min(max(j, 0), nc - 1)
-        j1 = min(max(j + 1, 0), nc - 1)
-        i0 = min(max(i, 0), nr - 1)
-        i1 = min(max(i + 1, 0), nr - 1)
-        acc = 0.0
-        ws = 0.0
-        v = grid[i0, j0]
-        if v == v:
-            w = (1 - tx) * (1 - ty)
-            acc += w * v
-            ws += w
-        v = grid[i0, j1]
-        if v == v:
-            w = tx * (1 - ty)
-            acc += w * v
-            ws += w
-        v = grid[i1, j0]
-        if v == v:
-            w = (1 - tx) * ty
-            acc += w * v
-            ws += w
-        v = grid[i1, j1]
-        if v == v:
-            w = tx * ty
-            acc += w * v
-            ws += w
-        out[k] = acc / ws if ws > 1e-12 else np.nan
-    return out
 
 
 # -- morphology with NaN = "no data" -----------------------------------------------------
