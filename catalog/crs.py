@@ -18,7 +18,7 @@ from .geotiff import geotiff_signature, parse_geotiff
 from .geotiff import unit_of as _unit_of
 
 __all__ = ["FileCRS", "crs_from_header", "check_plausible", "file_crs_from_user", "parse_user_crs",
-           "horizontal_part", "vertical_part"]
+           "horizontal_part", "vertical_part", "outside_area_of_use", "misplaced_files"]
 
 _WKT = "WKT2_2019"
 
@@ -229,6 +229,50 @@ def _check_area_of_use(info: _Info, xmin, ymin, xmax, ymax) -> str | None:
                 f"use ({name}: lon {w0:.2f}..{e0:.2f}, lat {s0:.2f}..{n0:.2f}); "
                 f"the tag probably does not match the coordinates")
     return None
+
+
+def outside_area_of_use(crs_text: str, lonlat_boxes) -> list[str | None]:
+    """Per lon/lat box (lon0, lat0, lon1, lat1): why data there cannot go into a mosaic in ``crs_text``,
+    or None when it can.
+
+    A file whose own CRS tag is plausible may still be tagged wrongly: EPSG:32631 on Lambert-93
+    coordinates maps to the North Sea at lat 56.6°, inside UTM 31N's area of use, and
+    reprojected into a Lambert-93 mosaic lands 1,455 km north of France. Its lon/lat box gives
+    it away: its centre must lie within the mosaic CRS's area of use, give or take max(1°, 10 %
+    of the area's height) in latitude and max(3°, half its width) in longitude (generous:
+    national mosaics use a UTM zone far beyond its 6°, as Norway does EPSG:25833).
+    """
+    info = _info_for_text(str(crs_text))
+    aou = info.aou if info.kind == "projected" else None
+    out: list[str | None] = []
+    for box in lonlat_boxes:
+        if aou is None or box is None:
+            out.append(None)
+            continue
+        lo0, la0, lo1, la1 = (float(v) for v in box)
+        if not all(math.isfinite(v) for v in (lo0, la0, lo1, la1)):
+            out.append("its footprint cannot be placed in longitude/latitude")
+            continue
+        clon, clat = 0.5 * (lo0 + lo1), 0.5 * (la0 + la1)
+        west, south, east, north, name = aou
+        e = east + 360.0 if east < west else east
+        c = clon + 360.0 if east < west and clon < west else clon
+        mlon, mlat = max(3.0, 0.5 * (e - west)), max(1.0, 0.1 * (north - south))
+        if max(west - c, c - e, 0.0) > mlon or max(south - clat, clat - north, 0.0) > mlat:
+            out.append(f"its points lie around lon {clon:.3f}, lat {clat:.3f}, far outside the area of use of the "
+                       f"mosaic CRS {info.label} ({name}: lon {west:.2f}..{east:.2f}, lat {south:.2f}..{north:.2f}); "
+                       f"reprojected they would land far from every other file: its CRS tag is probably wrong")
+        else:
+            out.append(None)
+    return out
+
+
+def misplaced_files(catalog, crs_text: str, file_ids=None) -> dict[int, str]:
+    """file id -> reason, for the usable files of ``catalog`` (all, or ``file_ids``) whose lon/lat
+    box lies far outside the area of use of ``crs_text`` (:func:`outside_area_of_use`)."""
+    boxes = catalog.lonlat_boxes(file_ids)
+    ids = sorted(boxes)
+    return {i: r for i, r in zip(ids, outside_area_of_use(crs_text, [boxes[i] for i in ids])) if r}
 
 
 def _outside_area_warning(info: _Info, bounds) -> str | None:

@@ -41,7 +41,10 @@ CREATE TABLE IF NOT EXISTS files (
     reason TEXT,
     warnings TEXT,
     added_scan INTEGER, changed_scan INTEGER, seen_scan INTEGER, removed_scan INTEGER,
-    acquired_start REAL, acquired_end REAL, acquired_source TEXT  -- from the header (catalog.scan.acquisition_dates)
+    acquired_start REAL, acquired_end REAL, acquired_source TEXT,  -- from the header (catalog.scan.acquisition_dates)
+    content_fp TEXT,                   -- sampled fingerprint of the point records (catalog.checks.content_fingerprint)
+    content_sha TEXT,                  -- SHA-1 of all of them, computed only for files sharing a content_fp
+    duplicate_of INTEGER               -- quarantined as an exact copy of this file's points
 );
 CREATE INDEX IF NOT EXISTS files_status ON files(status);
 CREATE INDEX IF NOT EXISTS files_changed ON files(changed_scan);
@@ -147,7 +150,8 @@ class Catalog:
             self.conn.execute("INSERT OR IGNORE INTO meta VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
             self.conn.commit()
 
-    _ADDED_COLUMNS = (("acquired_start", "REAL"), ("acquired_end", "REAL"), ("acquired_source", "TEXT"))
+    _ADDED_COLUMNS = (("acquired_start", "REAL"), ("acquired_end", "REAL"), ("acquired_source", "TEXT"),
+                      ("content_fp", "TEXT"), ("content_sha", "TEXT"), ("duplicate_of", "INTEGER"))
 
     def _migrate(self):
         """Columns added since a catalogue was created (NULL until its files are rescanned)."""
@@ -233,8 +237,8 @@ class Catalog:
         cols = ["size", "mtime", "fingerprint", "point_count", "point_format", "version", "scale_x", "scale_y",
                 "scale_z", "offset_x", "offset_y", "offset_z", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax",
                 "is_copc", "crs_wkt", "crs_epsg", "crs_source", "crs_unit", "status", "reason", "warnings",
-                "acquired_start", "acquired_end", "acquired_source"]
-        vals = [rec.get(c) for c in cols]
+                "acquired_start", "acquired_end", "acquired_source", "content_fp", "content_sha", "duplicate_of"]
+        vals = [rec.get(c) for c in cols]  # content_sha, duplicate_of: None (decided again after the scan)
         vals[cols.index("warnings")] = json.dumps(list(rec.get("warnings") or []))
         if row is None:
             cur = self.conn.execute(
@@ -312,6 +316,13 @@ class Catalog:
             "WHERE r.lon_max >= ? AND r.lon_min <= ? AND r.lat_max >= ? AND r.lat_min <= ? AND f.status='ok'",
             (lo0, lo1, la0, la1))]
 
+    def lonlat_boxes(self, file_ids: Iterable[int] | None = None) -> dict[int, tuple[float, float, float, float]]:
+        """file id -> its lon/lat box (lon0, lat0, lon1, lat1) in the R*Tree, for usable files (all, or ``file_ids``)."""
+        rows = self.conn.execute("SELECT r.id, r.lon_min, r.lat_min, r.lon_max, r.lat_max FROM files_rtree r "
+                                 "JOIN files f ON f.id = r.id WHERE f.status = 'ok'")
+        want = None if file_ids is None else set(file_ids)
+        return {i: (a, b, c, d) for i, a, b, c, d in rows if want is None or i in want}
+
     def changed_since(self, scan_id: int) -> list[FileRecord]:
         """Files added, changed, removed or re-assigned in a scan after ``scan_id``."""
         rows = self.conn.execute(f"SELECT {_COLS} FROM files WHERE changed_scan > ? ORDER BY path", (scan_id,))
@@ -337,6 +348,64 @@ class Catalog:
     def set_acquisition(self, path: str, start: float | None, end: float | None, source: str | None) -> None:
         self.conn.execute("UPDATE files SET acquired_start=?, acquired_end=?, acquired_source=? WHERE path=?",
                           (start, end, source, path))
+
+    # -- content fingerprints and duplicates (catalog.scan.resolve_duplicates) ------------------
+    def missing_content(self, paths: Iterable[str]) -> list[str]:
+        """Those of ``paths`` (usable files) whose content was never fingerprinted (catalogued by an
+        older pointmill, before the scan's point-storage checks)."""
+        want = set(paths)
+        rows = self.conn.execute("SELECT path FROM files WHERE content_fp IS NULL AND status = 'ok'")
+        return [p for (p,) in rows if p in want]
+
+    def set_content_fp(self, path: str, fp: str | None) -> None:
+        self.conn.execute("UPDATE files SET content_fp=?, content_sha=NULL WHERE path=?", (fp, path))
+
+    def quarantine(self, file_id: int, reason: str, scan_id: int | None) -> None:
+        """Set a usable file aside (its footprint stays in the history, so incremental jobs see the change)."""
+        self._snapshot(file_id, scan_id)
+        self.conn.execute("UPDATE files SET status='quarantined', reason=?, changed_scan=COALESCE(?, changed_scan) "
+                          "WHERE id=?", (reason, scan_id, file_id))
+
+    def duplicate_candidates(self) -> list[list[tuple]]:
+        """Groups (two or more) of usable or duplicate files sharing a content fingerprint: per file
+        (id, path, size, content_sha, effective CRS, duplicate_of). Plus every duplicate whose group
+        shrank to itself (its original changed or went), alone in its group."""
+        sql = ("SELECT id, path, size, content_sha, CASE WHEN assigned_crs IS NOT NULL AND assigned_crs != '' "
+               "THEN assigned_crs ELSE crs_wkt END, duplicate_of, content_fp FROM files "
+               "WHERE content_fp IS NOT NULL AND (status = 'ok' OR duplicate_of IS NOT NULL)")
+        fps = [r[0] for r in self.conn.execute(
+            "SELECT content_fp FROM files WHERE content_fp IS NOT NULL AND (status = 'ok' OR duplicate_of IS NOT NULL) "
+            "GROUP BY content_fp HAVING count(*) > 1")]
+        groups: dict[str, list[tuple]] = {}
+        for i in range(0, len(fps), 500):
+            part = fps[i:i + 500]
+            for r in self.conn.execute(sql + f" AND content_fp IN ({','.join('?' * len(part))}) ORDER BY id", part):
+                groups.setdefault(r[6], []).append(r[:6])
+        for r in self.conn.execute("SELECT id, path, size, content_sha, NULL, duplicate_of, content_fp FROM files "
+                                   "WHERE duplicate_of IS NOT NULL"):
+            if r[6] not in groups:
+                groups[r[6] or f"none-{r[0]}"] = [r[:6]]
+        return list(groups.values())
+
+    def set_content_sha(self, file_id: int, sha: str) -> None:
+        self.conn.execute("UPDATE files SET content_sha=? WHERE id=?", (sha, file_id))
+
+    def set_duplicate(self, file_id: int, keeper: int | None, reason: str | None, scan_id: int | None) -> None:
+        """Mark file ``file_id`` as a copy of ``keeper``'s points (quarantined), or (``keeper`` None) usable again."""
+        self._snapshot(file_id, scan_id)
+        if keeper is None:
+            self.conn.execute("UPDATE files SET status='ok', reason=NULL, duplicate_of=NULL, "
+                              "changed_scan=COALESCE(?, changed_scan) WHERE id=?", (scan_id, file_id))
+        else:
+            self.conn.execute("UPDATE files SET status='quarantined', reason=?, duplicate_of=?, "
+                              "changed_scan=COALESCE(?, changed_scan) WHERE id=?", (reason, keeper, scan_id, file_id))
+
+    def duplicate_of(self, file_id: int) -> int | None:
+        try:
+            row = self.conn.execute("SELECT duplicate_of FROM files WHERE id=?", (file_id,)).fetchone()
+        except sqlite3.OperationalError:  # a catalogue from before duplicates were detected, opened read-only
+            return None
+        return None if row is None else row[0]
 
     def counts(self) -> dict[str, int]:
         return dict(self.conn.execute("SELECT status, count(*) FROM files GROUP BY status").fetchall())

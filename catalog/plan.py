@@ -254,9 +254,10 @@ class Plan:
             yield ChunkTask(ti, tj, (x0, y0, x1, y1), (x0 - b, y0 - b, x1 + b, y1 + b), tuple(files))
 
 
-def catalog_extent(catalog: Catalog, crs: str) -> tuple[float, float, float, float]:
-    """Bounding box, in ``crs``, of every usable file of the catalogue."""
-    records = list(catalog.files("ok"))
+def catalog_extent(catalog: Catalog, crs: str, exclude=()) -> tuple[float, float, float, float]:
+    """Bounding box, in ``crs``, of every usable file of the catalogue (but those of ids ``exclude``)."""
+    exclude = set(exclude)
+    records = [r for r in catalog.files("ok") if r.id not in exclude]
     if not records:
         raise CatalogError(f"catalogue {catalog.path} holds no usable file")
     boxes = file_boxes_in(records, crs)
@@ -268,8 +269,9 @@ def catalog_extent(catalog: Catalog, crs: str) -> tuple[float, float, float, flo
 
 def plan_chunks(catalog: Catalog, layout: MosaicLayout, crs: str, buffer: float,
                 only_tiles: set[tuple[int, int]] | None = None,
-                empty_tiles: set[tuple[int, int]] | None = None) -> Plan:
-    """Plan the chunks of ``layout``: candidate files from the R*Tree, exact boxes in ``crs``.
+                empty_tiles: set[tuple[int, int]] | None = None, exclude=()) -> Plan:
+    """Plan the chunks of ``layout``: candidate files from the R*Tree (but those of ids ``exclude``),
+    exact boxes in ``crs``.
 
     ``only_tiles`` and ``empty_tiles``: see :class:`Plan`."""
     from pyproj import Transformer
@@ -278,7 +280,7 @@ def plan_chunks(catalog: Catalog, layout: MosaicLayout, crs: str, buffer: float,
     b = buffer
     tr = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
     lon0, lat0, lon1, lat1 = tr.transform_bounds(x0 - b, y0 - b, x1 + b, y1 + b, densify_pts=21)
-    ids = catalog.query_lonlat((lon0, lat0, lon1, lat1))
+    ids = set(catalog.query_lonlat((lon0, lat0, lon1, lat1))) - set(exclude)
     records = [catalog.get(i) for i in sorted(ids)]
     boxes = file_boxes_in(records, crs) if records else np.zeros((0, 4))
     return Plan(records, boxes, layout, buffer, only_tiles, empty_tiles)

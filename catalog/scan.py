@@ -1,8 +1,10 @@
 """Header-only scans of LAS, LAZ and COPC files into the catalogue.
 
-A scan reads each file's header and VLRs with laspy (never its points), records what it
-finds, and quarantines, with the reason, any file it cannot use. A rescan reads only
-files whose size or mtime changed; files that disappeared are marked removed.
+A scan reads each file's header and VLRs with laspy (never decodes its points), runs the cheap
+checks of :mod:`catalog.checks` (can the header describe its points, does the file hold them),
+records what it finds and a content fingerprint, and quarantines, with the reason, any file it
+cannot use, and every exact copy of another file's points but one. A rescan reads only files
+whose size or mtime changed; files that disappeared are marked removed.
 """
 from __future__ import annotations
 
@@ -16,6 +18,7 @@ from typing import Callable, Iterable, Iterator
 
 import laspy
 
+from .checks import content_fingerprint, content_hash, header_problems, storage_problems
 from .db import Catalog
 
 log = logging.getLogger(__name__)
@@ -124,6 +127,8 @@ def read_header_record(path: Path, assume_crs: str | None = None, assigned_crs: 
         rec["fingerprint"] = fingerprint(path, st.st_size, st.st_mtime_ns)
         with laspy.open(str(path)) as reader:
             h = reader.header
+            problems = header_problems(h) or storage_problems(path, h, st.st_size)
+            rec["content_fp"] = None if problems else content_fingerprint(path, h, st.st_size)
             rec.update(
                 point_count=int(h.point_count), point_format=int(h.point_format.id),
                 version=f"{h.version.major}.{h.version.minor}",
@@ -142,6 +147,8 @@ def read_header_record(path: Path, assume_crs: str | None = None, assigned_crs: 
                warnings=list(fcrs.warnings))
     if rec["point_count"] == 0:
         rec.update(status="quarantined", reason="file holds no points")
+    elif problems:
+        rec.update(status="quarantined", reason="; ".join(problems))
     elif fcrs.problem and not assigned_crs:
         rec.update(status="quarantined", reason=fcrs.problem)
     else:
@@ -202,6 +209,9 @@ def scan(catalog: Catalog, paths: Iterable[str | Path], *, assume_crs: str | Non
     result.unchanged = len(seen)
     catalog.touch(seen, scan_id)
     _backfill_acquisition(catalog, seen)
+    for path, reason in _backfill_checks(catalog, seen, scan_id):
+        result.quarantined.append((path, reason))
+        log.warning("quarantined %s: %s", path, reason)
 
     assigned = {r.path: r.assigned_crs for r in catalog.files(status=None) if r.assigned_crs}
     from .vpc import vpc_crs_hints
@@ -237,6 +247,9 @@ def scan(catalog: Catalog, paths: Iterable[str | Path], *, assume_crs: str | Non
         gone = [p for p in known if p not in present and any(_under(p, r) for r in roots)]
         result.removed = gone
         catalog.mark_removed(gone, scan_id)
+    for path, reason in resolve_duplicates(catalog, scan_id):
+        result.quarantined.append((path, reason))
+        log.warning("quarantined %s: %s", path, reason)
     catalog.commit()
     catalog.finish_scan(scan_id, result.counts())
     return result
@@ -253,6 +266,65 @@ def _backfill_acquisition(catalog: Catalog, paths: list[str]) -> None:
         except Exception:  # noqa: BLE001 - unreadable now: it will be rescanned as changed anyway
             dates = (None, None, "none")
         catalog.set_acquisition(path, *dates)
+
+
+def resolve_duplicates(catalog: Catalog, scan_id: int | None = None) -> list[tuple[str, str]]:
+    """Keep one file of every set of exact copies of the same points; returns the files newly set aside.
+
+    Files sharing a content fingerprint (:func:`catalog.checks.content_fingerprint`) are
+    candidates; the SHA-1 of all their point records (read only for candidates) and their CRS
+    must also agree. The file catalogued first is kept; the others are quarantined with
+    ``duplicate of PATH``, so a job uses the points once. A copy whose original changed or went
+    is usable again. Every change is recorded in the file's history (incremental jobs see it).
+    """
+    from .errors import UnreadableFileError
+
+    newly = []
+    for group in catalog.duplicate_candidates():
+        sub: dict[tuple, list[tuple]] = {}
+        for fid, path, size, sha, crs, dup in group:
+            if len(group) > 1 and sha is None:
+                try:
+                    sha = content_hash(path)
+                except (OSError, UnreadableFileError, laspy.errors.LaspyException) as exc:
+                    log.warning("cannot hash %s to compare it with its look-alikes: %s", path, exc)
+                    sha = f"unreadable:{fid}"
+                catalog.set_content_sha(fid, sha)
+            sub.setdefault((sha, crs), []).append((fid, path, dup))
+        for members in sub.values():
+            keeper = min(members)
+            for fid, path, dup in members:
+                if fid == keeper[0]:
+                    if dup is not None:
+                        catalog.set_duplicate(fid, None, None, scan_id)
+                elif dup != keeper[0]:
+                    reason = f"duplicate of {keeper[1]}: the same point records (used once, from that file)"
+                    catalog.set_duplicate(fid, keeper[0], reason, scan_id)
+                    newly.append((path, reason))
+    return newly
+
+
+def _backfill_checks(catalog: Catalog, paths: list[str], scan_id: int) -> list[tuple[str, str]]:
+    """The point-storage checks and the content fingerprint of unchanged usable files catalogued before
+    they existed (headers and sampled bytes only, once). Returns the files they set aside."""
+    out = []
+    for path in catalog.missing_content(paths):
+        try:
+            size = os.path.getsize(path)
+            with laspy.open(path) as reader:
+                h = reader.header
+                problems = header_problems(h) or storage_problems(path, h, size)
+                fp = None if problems else content_fingerprint(path, h, size)
+        except Exception as exc:  # noqa: BLE001 - unreadable now: it will be rescanned as changed anyway
+            log.warning("cannot check %s: %s", path, exc)
+            continue
+        catalog.set_content_fp(path, fp)
+        if problems:
+            rec = catalog.by_path(path)
+            reason = "; ".join(problems)
+            catalog.quarantine(rec.id, reason, scan_id)
+            out.append((path, reason))
+    return out
 
 
 def _under(path: str, root: str) -> bool:

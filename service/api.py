@@ -311,7 +311,7 @@ def products_router(service) -> APIRouter:
            responses=error_responses(401, 403))
     def products(who: Principal = Depends(read)):
         mosaics = []
-        for j in service.store.list_jobs([JobState.SUCCEEDED, JobState.PARTIAL], limit=1000):
+        for j in service.store.list_jobs([s for s in JobState if s.wrote_mosaic], limit=1000):
             spec = j.spec or {}
             mosaics.append({"job": j.id, "name": j.name, "state": j.state.value, "output": j.output,
                             "products": spec.get("products"), "crs": spec.get("crs"), "cell": spec.get("cell"),

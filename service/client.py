@@ -23,7 +23,9 @@ import httpx
 
 from pointmill.catalog.errors import PointmillError
 
-TERMINAL = ("succeeded", "partial", "failed", "cancelled")
+TERMINAL = ("succeeded", "succeeded_with_warnings", "partial", "failed", "cancelled")
+#: terminal states whose mosaic holds every tile ("succeeded_with_warnings": some input points left out)
+SUCCEEDED = ("succeeded", "succeeded_with_warnings")
 
 
 class APIError(PointmillError):
@@ -108,6 +110,16 @@ class JobStatus:
     @property
     def done(self) -> bool:
         return self.state in TERMINAL
+
+    @property
+    def succeeded(self) -> bool:
+        """Every tile written (state ``succeeded`` or ``succeeded_with_warnings``)."""
+        return self.state in SUCCEEDED
+
+    @property
+    def warnings(self) -> bool:
+        """Ended ``succeeded_with_warnings``: some input points were left out (the report's ``lost_files``)."""
+        return self.state == "succeeded_with_warnings"
 
     @property
     def progress(self) -> dict:

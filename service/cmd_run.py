@@ -85,19 +85,35 @@ def print_report(report, out=None):
           f"({report.done} computed, {report.empty} empty, {report.skipped} already done, {report.failed} failed); "
           f"{report.points:,} points in {report.elapsed:.1f} s ({report.points_per_s / 1e6:.2f} M points/s)",
           file=out)
+    if report.error:
+        print(f"  {report.error}", file=out)
     for f in report.failures[:20]:
         print(f"  failed {f.get('key')}: {f.get('error')}", file=out)
     for f in report.skipped_files[:20]:
         print(f"  skipped file {f.get('path')}: {f.get('reason')}", file=out)
+    for w in report.warnings[:5]:
+        print(f"  warning {w.get('chunk')}: {w.get('message')}", file=out)
+    if len(report.warnings) > 5:
+        print(f"  ... {len(report.warnings) - 5} more warnings (see the report)", file=out)
+    for f in report.lost_files[:20]:
+        print(f"  points lost ({f.get('stage')}) {f.get('path')}: {f.get('reason')}", file=out)
+    if len(report.lost_files) > 20:
+        print(f"  ... {len(report.lost_files) - 20} more files lost points (see the report)", file=out)
+    if report.retries:
+        lost = (f", {report.lost_attempts} lost with a dead worker ({report.lost_seconds:.1f} s of work)"
+                if report.lost_attempts else "")
+        print(f"  retries: {report.retries}{lost}", file=out)
 
 
 def cmd_run(args) -> int:
     spec = load_spec(args)
     report = execute(spec, scheduler=args.scheduler, n_workers=args.workers, quiet=args.quiet,
                      report_path=args.report)
+    from .report import exit_code
+
     print_report(report)
     print(f"mosaic: {spec.output}")
-    return 0 if report.state.value == "succeeded" else 1
+    return exit_code(report.state)
 
 
 def cmd_plan(args) -> int:

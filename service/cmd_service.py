@@ -111,7 +111,9 @@ def cmd_submit(args) -> int:
             return 0
         st = job.wait(progress=True)
         print(f"{st.id}: {st.state}" + (f" ({st.error})" if st.error else ""))
-        return 0 if st.state == "succeeded" else 1
+        from .report import exit_code
+
+        return exit_code(st.state)
 
 
 def cmd_jobs(args) -> int:

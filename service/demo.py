@@ -72,4 +72,6 @@ def run_demo(out: str | None = None, seed: int = 0, n_workers: int | None = None
     print(f"DTM error vs true terrain: RMSE {errs['rmse_open']:.3f} m over open ground, "
           f"{errs['rmse_all']:.3f} m over all {errs['cells']:,} cells (95th pct |err| {errs['p95_abs_all']:.3f} m)")
     print("open it:   python -c \"import xarray as xr; print(xr.open_zarr('%s'))\"" % spec.output)
-    return 0 if report.state.value == "succeeded" else 1
+    from .report import exit_code
+
+    return exit_code(report.state)

@@ -204,7 +204,7 @@ class ExportRunner:
 
     def submit(self, req: ExportRequest, owner: str | None = None) -> ExportRecord:
         job = self.service.store.get_job(req.job)
-        if job.state not in (JobState.SUCCEEDED, JobState.PARTIAL):
+        if not job.state.wrote_mosaic:
             from .errors import JobStateError
 
             raise JobStateError(f"job {job.id} is {job.state.value}: only a finished job's mosaic is exported")

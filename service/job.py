@@ -30,6 +30,7 @@ class PreparedJob:
     plan: Plan
     report_extras: dict = field(default_factory=dict)
     record: "object | None" = None  # service.modes.MosaicRecord: the mosaic's done tiles
+    lost_files: list = field(default_factory=list)  # files this job cannot use (_lost_before_reading)
 
     @property
     def total(self) -> int:
@@ -37,6 +38,15 @@ class PreparedJob:
 
     def tasks(self) -> Iterator[ChunkTask]:
         return self.plan.tasks()
+
+    def clear_tile(self, key: str) -> None:
+        """Reset chunk ``key``'s tile to nodata in every layer (a chunk that failed for good, whose last
+        attempt may have died halfway through its write)."""
+        from pointmill.workers.writer import MosaicWriter
+
+        _, ti, tj = key.split("_")
+        ctx = self.context
+        MosaicWriter(ctx.output, ctx.layout, ctx.mosaic_id or None).clear_tile(int(ti), int(tj))
 
     def finish(self, client=None) -> dict:
         """After the chunk stream: rebuild the overview chunks above this job's tiles (Dask tasks with
@@ -52,11 +62,11 @@ class PreparedJob:
         return update_overviews(store, rc, client=client)
 
 
-def _area_bbox_and_tiles(spec: JobSpec, catalog: Catalog, grid: TileGrid):
+def _area_bbox_and_tiles(spec: JobSpec, catalog: Catalog, grid: TileGrid, exclude=()):
     """(bbox in the mosaic CRS, the polygon in the mosaic CRS or None) of the job's area (:mod:`.area`)."""
     area = job_area(spec)
     if area is None:
-        return catalog_extent(catalog, spec.crs), None
+        return catalog_extent(catalog, spec.crs, exclude), None
     area = area.in_crs(spec.crs)
     return area.bbox, area.geometry  # the plan keeps the tiles that meet a polygon (Plan.keep_meeting)
 
@@ -176,8 +186,13 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     except CatalogError as exc:
         raise SpecError([("catalog", str(exc))]) from None
     try:
+        from pointmill.catalog.crs import misplaced_files
+
+        # files whose footprint lies far outside the mosaic CRS's area of use (a wrong CRS tag) are
+        # left out of the extent and the plan, and reported (lost_files)
+        misplaced = misplaced_files(catalog, spec.crs)
         try:
-            bbox, geom = _area_bbox_and_tiles(spec, catalog, grid)
+            bbox, geom = _area_bbox_and_tiles(spec, catalog, grid, misplaced)
         except CatalogError:
             if spec.mode != "incremental" or spec.area is not None:
                 raise
@@ -212,7 +227,8 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
             empty_tiles = record.marked() or None
         if only_tiles is not None:
             tiles = only_tiles if tiles is None else tiles & only_tiles
-        plan = plan_chunks(catalog, layout, spec.crs, buffer, only_tiles=tiles, empty_tiles=empty_tiles)
+        plan = plan_chunks(catalog, layout, spec.crs, buffer, only_tiles=tiles, empty_tiles=empty_tiles,
+                           exclude=misplaced)
         if geom is not None:
             plan.keep_meeting(geom)
         if plan.total == 0 and spec.mode in ("full", "replace", "resume"):
@@ -237,6 +253,7 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
             transforms[src] = tp
             warnings.extend(tp.warnings)
         quarantined = [(r.path, r.reason) for r in catalog.files("quarantined")]
+        lost_files = _lost_before_reading(catalog, spec, layout, buffer, misplaced, tiles)
         acquisition = _acquisition(catalog.acquisition([r.id for r in plan.records]), len(plan.records))
     finally:
         catalog.close()
@@ -246,8 +263,9 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     if create_output:
         if spec.mode == "replace" and state == "mosaic":
             replace_output(spec.output)
-        elif state == "absent" and "://" not in spec.output and Path(spec.output).is_dir():
-            Path(spec.output).rmdir()  # an empty folder: the mosaic takes its place
+        elif (state == "absent" and "://" not in spec.output and Path(spec.output).is_dir()
+              and not any(Path(spec.output).iterdir())):
+            Path(spec.output).rmdir()  # an empty folder: the mosaic takes its place (a stub: create_mosaic)
         extra_arrays, grids, extra_attrs = [], [], {}
         if "morphology" in spec.products:
             from pointmill.workers.morphology_stage import morphology_arrays
@@ -293,7 +311,43 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         extras["incremental"] = incremental
     for w in warnings:
         log.warning(w)
-    return PreparedJob(spec, ctx, layout, plan, extras, record=record)
+    for f in lost_files:
+        log.warning("%s: not used (%s): %s", f["path"], f["stage"], f["reason"])
+    return PreparedJob(spec, ctx, layout, plan, extras, record=record, lost_files=lost_files)
+
+
+def _lost_before_reading(catalog: Catalog, spec: JobSpec, layout, buffer: float, misplaced: dict,
+                         tiles) -> list[dict]:
+    """The files whose points this job cannot use although they belong to it: quarantined by the scan
+    (exact duplicates excepted: their points come from the original) or misplaced (a CRS tag far
+    from the mosaic CRS's area of use). A job without an ``area`` is the whole catalogue, so each
+    counts; otherwise those whose footprint meets the job's tiles (``tiles``: an incremental job's).
+    One entry per file: path, stage (``scan`` or ``plan``), the header's point count, the reason."""
+    import math
+
+    import numpy as np
+
+    from pointmill.catalog.plan import file_boxes_in, tiles_meeting
+
+    whole = spec.area is None and spec.mode != "incremental"
+    cands = [(r, "scan", r.reason or "quarantined") for r in catalog.files("quarantined")
+             if catalog.duplicate_of(r.id) is None]
+    cands += [(catalog.get(i), "plan", why) for i, why in sorted(misplaced.items())]
+    out = []
+    for r, stage, reason in cands:
+        if layout is None:
+            continue
+        use = whole
+        if not whole and r.effective_crs and all(math.isfinite(v) for v in r.bounds2d):
+            try:
+                box = file_boxes_in([r], spec.crs)[0]
+            except Exception:  # noqa: BLE001 - a CRS PROJ cannot use: it cannot be placed in this job
+                box = np.full(4, np.nan)
+            met = tiles_meeting(box[None], layout, buffer) if np.isfinite(box).all() else set()
+            use = bool(met & tiles) if tiles is not None else bool(met)
+        if use:
+            out.append({"path": r.path, "stage": stage, "points": int(r.point_count or 0), "reason": reason})
+    return out
 
 
 def _now() -> str:

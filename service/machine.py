@@ -14,10 +14,12 @@ Policy
   (``base_delay * factor ** (attempt - 1)``, capped at ``max_delay``) until it has had
   ``max_attempts`` attempts; a non-retryable error (a corrupt file, a bad option) fails
   it at once. Due retries go before chunks never tried.
-- The job ends ``succeeded`` when every chunk is done (or was already done, or empty),
-  ``partial`` when some chunks failed and others succeeded, ``failed`` when no chunk
-  succeeded, and ``cancelled`` on :class:`Cancel`. :class:`Shutdown` stops the job
-  without a final state so the service resumes it on restart.
+- The job ends ``succeeded`` when every chunk is done (or was already done, or empty) and
+  no input point was lost; ``succeeded_with_warnings`` when every chunk is done but points
+  of some file were left out (the job started with ``warnings``: files set aside when it
+  was prepared, or a :class:`ChunkDone` reported some); ``partial`` when some chunks failed and others succeeded, ``failed``
+  when no chunk succeeded, and ``cancelled`` on :class:`Cancel`. :class:`Shutdown` stops
+  the job without a final state so the service resumes it on restart.
 """
 from __future__ import annotations
 
@@ -31,6 +33,7 @@ class JobState(str, Enum):
     QUEUED = "queued"
     RUNNING = "running"
     SUCCEEDED = "succeeded"
+    SUCCEEDED_WITH_WARNINGS = "succeeded_with_warnings"  # every tile written, but some input points left out
     PARTIAL = "partial"
     FAILED = "failed"
     CANCELLED = "cancelled"
@@ -38,6 +41,11 @@ class JobState(str, Enum):
     @property
     def terminal(self) -> bool:
         return self not in (JobState.QUEUED, JobState.RUNNING)
+
+    @property
+    def wrote_mosaic(self) -> bool:
+        """Ended with every tile, or some, written: the mosaic exists and has a report."""
+        return self in (JobState.SUCCEEDED, JobState.SUCCEEDED_WITH_WARNINGS, JobState.PARTIAL)
 
 
 class ChunkState(str, Enum):
@@ -78,6 +86,7 @@ class ChunkDone:
     now: float
     points: int = 0
     empty: bool = False
+    warnings: int = 0  # data warnings: input files whose points this chunk left out, in part or whole
 
 
 @dataclass(frozen=True)
@@ -224,12 +233,14 @@ class JobMachine:
     window: int
     policy: RetryPolicy = field(default_factory=RetryPolicy)
     total: int | None = None
+    warnings: int = 0  # data warnings known before any chunk ran (files set aside when the job was prepared)
 
     def __post_init__(self):
         if self.window < 1:
             raise ValueError("window (max in flight) must be at least 1")
         self.state = JobState.QUEUED
         self.error: str | None = None
+        self._warnings = int(self.warnings)
         self.failures: dict[str, str] = {}  # key -> last error, for chunks failed for good
         self._pending: deque[str] = deque()
         self._in_flight: set[str] = set()
@@ -298,6 +309,7 @@ class JobMachine:
         else:
             self._counts.done += 1
         self._counts.points += int(ev.points)
+        self._warnings += int(ev.warnings)
         state = ChunkState.EMPTY if ev.empty else ChunkState.DONE
         return [MarkChunk(ev.key, state, attempt), *self._fill()]
 
@@ -388,6 +400,10 @@ class JobMachine:
             elif c.failed:
                 self.state = JobState.PARTIAL
                 self.error = f"{c.failed} of {c.total} chunks failed"
+            elif self._warnings:
+                self.state = JobState.SUCCEEDED_WITH_WARNINGS
+                self.error = (f"every tile was written, with {self._warnings} data warning(s): input points left "
+                              f"out (the report's lost_files)")
             else:
                 self.state = JobState.SUCCEEDED
             out.append(FinishJob(self.state, self.error))

@@ -69,6 +69,8 @@ def output_state(output: str) -> str:
         attrs = read_attrs(output)  # Zarr v2 or v3, local or behind a URL
     except Exception:  # noqa: BLE001 - not a Zarr group (or nothing at a URL: object stores have no folders)
         return "absent" if "://" in output else "other"
+    if "pointmill:layout" not in attrs and "pointmill:creating" in attrs:
+        return "absent"  # a creation that never finished (workers.writer.is_stub): made again from scratch
     return "mosaic" if "pointmill:layout" in attrs else "other"
 
 

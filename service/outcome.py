@@ -52,4 +52,5 @@ def result_fields(result) -> dict:
         "timings": dict(get("timings", {}) or {}),
         "warnings": list(get("warnings", []) or []),
         "skipped_files": list(get("skipped_files", []) or []),
+        "lost": list(get("lost", []) or []),
     }

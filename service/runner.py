@@ -17,13 +17,15 @@ import uuid
 from collections import Counter, deque
 from typing import Any, Callable, Iterator
 
+from pointmill.errors import ClusterError
+
 from .cluster import connect, default_window
 from .machine import (Abort, Cancel, CancelChunks, ChunkDone, ChunkFailed, ChunkState, FinishJob, Halt,
                       JobMachine, JobState, MarkChunk, RequestTasks, Resize, Retry, RetryPolicy, Shutdown,
                       Start, Submit, TasksFed, Tick)
 from .outcome import execute_chunk, result_fields
 from .progress import Progress
-from .report import MAX_REPORTED_FAILURES, MAX_REPORTED_WARNINGS, JobReport
+from .report import MAX_REPORTED_FAILURES, MAX_REPORTED_LOST, MAX_REPORTED_WARNINGS, JobReport
 from .store import Ledger, MemoryLedger
 
 log = logging.getLogger(__name__)
@@ -42,7 +44,7 @@ def _input_paths(task, limit: int = 20) -> list[str]:
 
 class _Driver:
     def __init__(self, *, prepared, client, ledger: Ledger, chunk_fn, machine: JobMachine, progress,
-                 cancel, stop, progress_interval, clock, resize):
+                 cancel, stop, progress_interval, clock, resize, scheduler_grace: float = 10.0):
         self.prepared = prepared
         self.client = client
         self.ledger = ledger
@@ -72,6 +74,9 @@ class _Driver:
         self.t0 = clock()
         self.points_now = 0
         self.chunks_now = 0
+        self.lost_read: dict[tuple[str, str], dict] = {}  # (path, kind) -> lost_files entry (read stage)
+        self.attempts = _AttemptTracker(client, f"pointmill-{self.token}-")
+        self.watch = _SchedulerWatch(client, scheduler_grace, clock)
 
     # -- main loop ------------------------------------------------------------------------
     def run(self):
@@ -93,6 +98,13 @@ class _Driver:
             if self.stop is not None and self.stop.is_set():
                 self.apply(self.m.handle(Shutdown(self.clock())))
                 break
+            gone = self.watch.check()
+            if gone is not None:  # the scheduler went away: stop now, the ledger resumes later
+                raise ClusterError(gone)
+            if self.watch.disconnected:  # its futures were cancelled; wait for it (within the grace)
+                time.sleep(0.2)
+                continue
+            self.count_lost_attempts()
             now = self.clock()
             deadline = self.m.next_deadline()
             timeout = 0.2 if deadline is None else min(0.2, max(0.0, deadline - now))
@@ -122,7 +134,9 @@ class _Driver:
 
     # -- events from Dask ---------------------------------------------------------------------
     def on_completed(self, future, result):
+        self.count_lost_attempts()  # a worker's death is reported before the attempt that replaced it ends
         key = self.by_future.pop(future.key, None)
+        self.attempts.forget(future.key)
         if key is None or self.futures.get(key) is not future:
             return  # cancelled or superseded
         del self.futures[key]
@@ -140,7 +154,9 @@ class _Driver:
         if outcome["ok"]:
             f = result_fields(outcome["result"])
             outcome["fields"] = f
-            self.apply(self.m.handle(ChunkDone(key, now, f["points"], empty=f["status"] == "empty")))
+            warned = len({e.get("path") for e in f["lost"]}) + len(f["skipped_files"])  # input points left out
+            self.apply(self.m.handle(ChunkDone(key, now, f["points"], empty=f["status"] == "empty",
+                                               warnings=warned)))
         else:
             self.apply(self.m.handle(ChunkFailed(key, now, outcome["error"], bool(outcome["retryable"]))))
 
@@ -165,7 +181,7 @@ class _Driver:
                 futs = [self.futures.pop(k) for k in a.keys if k in self.futures]
                 for f in futs:
                     self.by_future.pop(f.key, None)
-                if futs:
+                if futs and self.client.status == "running":  # a lost scheduler cancelled them already
                     self.client.cancel(futs)
             elif isinstance(a, FinishJob):
                 self.final = a
@@ -201,7 +217,7 @@ class _Driver:
     def submit(self, a: Submit):
         task = self.tasks[a.key]
         self.ledger.start(a.key, getattr(task, "fingerprint", None))
-        fut = self.client.submit(execute_chunk, self.chunk_fn, task, self.ctx,
+        fut = self.client.submit(execute_announced, self.chunk_fn, task, self.ctx,
                                  key=f"pointmill-{self.token}-{a.key}-{a.attempt}", pure=False, retries=0)
         self.futures[a.key] = fut
         self.by_future[fut.key] = a.key
@@ -225,7 +241,12 @@ class _Driver:
             for item in f.get("skipped_files", []):
                 path, reason = (item if isinstance(item, (tuple, list)) else (item, ""))
                 self.skipped_files.append({"chunk": a.key, "path": str(path), "reason": str(reason)})
+                self.record_lost(a.key, {"path": path, "kind": "skipped", "points": 0,
+                                         "reason": f"left out of the chunk: {reason}"})
+            for e in f.get("lost", []):
+                self.record_lost(a.key, e)
         elif a.state is ChunkState.FAILED:
+            self.reset_tile(a.key)
             self.ledger.finish(a.key, a.state, worker=o.get("worker"), seconds=o.get("seconds"), error=a.error)
             self.chunks_now += 1
             if len(self.failures) < MAX_REPORTED_FAILURES:
@@ -256,26 +277,226 @@ class _Driver:
         elapsed = self.clock() - self.t0
         state = self.final.state if self.final else self.m.state
         error = self.final.error if self.final else self.m.error
+        lost_files = [dict(e) for e in (getattr(self.prepared, "lost_files", None) or [])]
+        lost_files += list(self.lost_read.values())
+        if state is JobState.SUCCEEDED_WITH_WARNINGS:
+            if lost_files:
+                first = lost_files[0]
+                error = (f"every tile was written, but {len(lost_files)} input file(s) lost points, e.g. "
+                         f"{first.get('path')}: {first.get('reason')}")
         return JobReport(state=state, error=error, total=c.total or 0, done=c.done, empty=c.empty,
                          skipped=c.skipped, failed=c.failed, points=c.points, elapsed=elapsed,
-                         points_per_s=c.points / elapsed if elapsed > 0 else 0.0, retries=c.retries,
-                         failures=self.failures, skipped_files=self.skipped_files, warnings=self.warnings,
+                         points_per_s=c.points / elapsed if elapsed > 0 else 0.0,
+                         retries=c.retries + self.attempts.lost, failures=self.failures,
+                         skipped_files=self.skipped_files, warnings=self.warnings,
                          timings=dict(self.timings), workers=dict(self.workers),
-                         extras=dict(getattr(self.prepared, "report_extras", {}) or {}))
+                         extras=dict(getattr(self.prepared, "report_extras", {}) or {}),
+                         lost_files=lost_files[:MAX_REPORTED_LOST], lost_attempts=self.attempts.lost,
+                         lost_seconds=round(self.attempts.lost_seconds, 3))
+
+    # -- attempts lost with workers, points lost in reading ------------------------------------------
+    def count_lost_attempts(self) -> None:
+        """Attempts that a dead worker took with it (Dask ran them again elsewhere): one more attempt each
+        in the ledger and the report."""
+        for fkey, _seconds in self.attempts.drain():
+            key = self.by_future.get(fkey)
+            if key is not None:
+                log.warning("chunk %s: its worker died while running it; Dask runs it again", key)
+                self.ledger.start(key, getattr(self.tasks.get(key), "fingerprint", None))
+
+    def reset_tile(self, key: str) -> None:
+        """A chunk failed for good: its tile goes back to nodata in every layer (an attempt killed
+        halfway through its write left some layers written)."""
+        clear = getattr(self.prepared, "clear_tile", None)
+        if clear is None:
+            return
+        try:
+            clear(key)
+        except Exception as exc:  # noqa: BLE001 - recorded failed anyway; a resume rewrites it
+            log.warning("chunk %s failed, and its tile could not be reset to nodata: %s", key, exc)
+
+    def record_lost(self, chunk: str, e: dict) -> None:
+        k = (str(e.get("path")), str(e.get("kind")))
+        cur = self.lost_read.get(k)
+        if cur is None:
+            if len(self.lost_read) >= MAX_REPORTED_LOST:
+                return
+            self.lost_read[k] = {"path": k[0], "stage": "read", "kind": k[1], "points": int(e.get("points", 0)),
+                                 "reason": str(e.get("reason", "")), "chunks": 1, "first_chunk": chunk}
+        else:
+            cur["chunks"] += 1
+            if int(e.get("points", 0)) > cur["points"]:
+                cur["points"], cur["reason"] = int(e.get("points", 0)), str(e.get("reason", ""))
+
+
+ATTEMPT_TOPIC = "pointmill-attempt"
+
+
+def execute_announced(chunk_fn, task, context) -> dict:
+    """:func:`~service.outcome.execute_chunk`, after telling the scheduler (an event on
+    :data:`ATTEMPT_TOPIC`) that this worker starts this task: the driver counts an attempt lost
+    when the worker dies before the task ends, which Dask itself retries without a trace."""
+    try:
+        from distributed import get_worker
+        from distributed.utils import sync
+
+        w = get_worker()
+        msg = {"key": str(w.get_current_task()), "worker": w.address}
+    except Exception:  # noqa: BLE001 - not on a worker (tests calling directly): nothing to count
+        return execute_chunk(chunk_fn, task, context)
+    try:  # a round trip, so that the scheduler has it even if this process dies the next instant
+        sync(w.loop, w.scheduler.log_event, topic=ATTEMPT_TOPIC, msg=msg, callback_timeout=10)
+    except Exception:  # noqa: BLE001 - an old scheduler: the batched stream (may lose an instant death)
+        w.log_event(ATTEMPT_TOPIC, msg)
+    return execute_chunk(chunk_fn, task, context)
+
+
+class _EventHub:
+    """One Dask event subscription per client and topic, shared by every driver on that client
+    (``Client.subscribe_topic`` keeps a single handler per topic)."""
+
+    _lock = threading.Lock()
+    _listeners: dict[tuple[str, str], list] = {}
+
+    @classmethod
+    def listen(cls, client, topic: str, fn) -> None:
+        key = (client.id, topic)
+        with cls._lock:
+            fns = cls._listeners.setdefault(key, [])
+            fns.append(fn)
+            if len(fns) == 1:
+                client.subscribe_topic(topic, lambda event, key=key: cls._dispatch(key, event))
+
+    @classmethod
+    def unlisten(cls, client, topic: str, fn) -> None:
+        key = (client.id, topic)
+        with cls._lock:
+            fns = cls._listeners.get(key, [])
+            if fn in fns:
+                fns.remove(fn)
+            if not fns:
+                cls._listeners.pop(key, None)
+                with contextlib.suppress(Exception):
+                    client.unsubscribe_topic(topic)
+
+    @classmethod
+    def _dispatch(cls, key, event) -> None:
+        with cls._lock:
+            fns = list(cls._listeners.get(key, ()))
+        for fn in fns:
+            fn(event)
+
+
+class _AttemptTracker:
+    """Counts the attempts lost with dead workers: a task that announced its start on a worker
+    (:func:`execute_announced`) and was still processing there when the scheduler removed it.
+    Events are queued on the client's thread and drained on the driver's."""
+
+    def __init__(self, client, prefix: str):
+        self.client = client
+        self.prefix = prefix
+        self.events: deque = deque()
+        self.started: dict[str, dict[str, float]] = {}  # future key -> worker -> start (scheduler clock)
+        self.lost = 0
+        self.lost_seconds = 0.0
+        self._on_start = lambda ev: self.events.append(("start", ev))
+        self._on_all = lambda ev: self.events.append(("all", ev))
+        self.subscribed = False
+        try:
+            _EventHub.listen(client, ATTEMPT_TOPIC, self._on_start)
+            _EventHub.listen(client, "all", self._on_all)
+            self.subscribed = True
+        except Exception:  # noqa: BLE001 - a client without events (a test double): nothing is counted
+            log.debug("no Dask events: attempts lost with workers are not counted", exc_info=True)
+
+    def drain(self) -> list[tuple[str, float]]:
+        """(future key, seconds it had run) of each attempt lost since the last call."""
+        out = []
+        while self.events:
+            kind, (ts, msg) = self.events.popleft()
+            if not isinstance(msg, dict):
+                continue
+            if kind == "start":
+                key = str(msg.get("key", ""))
+                if key.startswith(self.prefix):
+                    self.started.setdefault(key, {})[str(msg.get("worker"))] = float(ts)
+            elif msg.get("action") == "remove-worker" and not msg.get("expected"):
+                worker = str(msg.get("worker"))
+                for key in msg.get("processing-tasks") or ():
+                    t0 = self.started.get(str(key), {}).pop(worker, None)
+                    if t0 is not None:
+                        self.lost += 1
+                        self.lost_seconds += max(0.0, float(ts) - t0)
+                        out.append((str(key), max(0.0, float(ts) - t0)))
+        return out
+
+    def forget(self, future_key: str) -> None:
+        self.started.pop(future_key, None)
+
+    def close(self) -> None:
+        if self.subscribed:
+            _EventHub.unlisten(self.client, ATTEMPT_TOPIC, self._on_start)
+            _EventHub.unlisten(self.client, "all", self._on_all)
+            self.subscribed = False
+
+
+class _SchedulerWatch:
+    """Whether the client still has its scheduler. Dask cancels every future when the connection
+    drops and closes the client when it cannot reconnect; the job stops after ``grace`` seconds
+    without a scheduler (or at once when the client closed)."""
+
+    def __init__(self, client, grace: float, clock):
+        self.client = client
+        self.grace = float(grace)
+        self.clock = clock
+        self.since: float | None = None
+        self.lost = False
+
+    @property
+    def disconnected(self) -> bool:
+        return self.since is not None
+
+    def check(self) -> str | None:
+        """None while the scheduler is there (or within the grace); else why the job must stop."""
+        status = str(getattr(self.client, "status", "running"))
+        if status in ("running", "newly-created"):
+            self.since = None
+            return None
+        now = self.clock()
+        if self.since is None:
+            self.since = now
+            log.warning("lost the Dask scheduler %s (client %s); waiting up to %.0f s", self._address(), status,
+                        self.grace)
+        if status in ("closing", "closed") or now - self.since >= self.grace:
+            self.lost = True
+            return (f"lost the Dask scheduler {self._address()}: the client is {status} after "
+                    f"{now - self.since:.0f} s without it; chunks in flight were not recorded as done and are "
+                    f"computed when the job is resumed (mode = 'resume')")
+        return None
+
+    def _address(self) -> str:
+        try:
+            return str(self.client.scheduler.address)
+        except Exception:  # noqa: BLE001
+            return "?"
 
 
 def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, ledger: Ledger | None = None,
             progress: Callable[[Progress], None] | None = None, cancel: threading.Event | None = None,
             stop: threading.Event | None = None, max_in_flight: int | None = None, max_attempts: int = 3,
             policy: RetryPolicy | None = None, chunk_fn: Callable | None = None, n_workers: int | None = None,
-            progress_interval: float = 0.5, clock: Callable[[], float] = time.monotonic) -> JobReport:
+            progress_interval: float = 0.5, clock: Callable[[], float] = time.monotonic,
+            scheduler_grace: float = 10.0) -> JobReport:
     """Run one job to its end on Dask and return its report.
 
     ``prepared`` defaults to ``service.job.prepare_job(spec)`` and ``chunk_fn`` to
     ``workers.pipeline.run_chunk``. With neither ``client`` nor ``scheduler`` a LocalCluster
     of ``n_workers`` (default: one per core) single-threaded processes is started and closed.
     ``cancel`` ends the job as ``cancelled``; ``stop`` halts it without a final state (the
-    report's state stays ``running``) so that it can be resumed from ``ledger``.
+    report's state stays ``running``) so that it can be resumed from ``ledger``. When the client
+    loses its scheduler for ``scheduler_grace`` seconds (or closes), the job ends ``failed`` with a
+    :class:`~pointmill.errors.ClusterError` naming the scheduler; chunks in flight are recorded
+    cancelled, so the ledger resumes them later.
     """
     if prepared is None:
         from .job import prepare_job
@@ -294,10 +515,12 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
             client = connect(cleanup, scheduler, n_workers)
         window = max_in_flight or default_window(client)
         total = getattr(prepared, "total", None)
-        machine = JobMachine(window=window, policy=policy, total=total)
+        machine = JobMachine(window=window, policy=policy, total=total,
+                             warnings=len(getattr(prepared, "lost_files", None) or []))
         drv = _Driver(prepared=prepared, client=client, ledger=ledger, chunk_fn=chunk_fn, machine=machine,
                       progress=progress, cancel=cancel, stop=stop, progress_interval=progress_interval,
-                      clock=clock, resize=max_in_flight is None)
+                      clock=clock, resize=max_in_flight is None, scheduler_grace=scheduler_grace)
+        cleanup.callback(drv.attempts.close)
         try:
             drv.run()
         except Exception as exc:  # the task stream or the cluster failed: the job fails, in-flight work stops
@@ -309,8 +532,10 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
                     log.exception("while aborting")
                     drv.final = FinishJob(JobState.FAILED, f"{type(exc).__name__}: {exc}")
         report = drv.report()
+        if drv.watch.lost:  # nothing more can run on this client: the overviews wait for the resumed job
+            return report
         finish = getattr(prepared, "finish", None)  # the mosaic's overviews, after every tile is written
-        if finish is not None and report.state in (JobState.SUCCEEDED, JobState.PARTIAL):
+        if finish is not None and report.state.wrote_mosaic:
             try:
                 report.extras["overviews"] = finish(client)
             except Exception as exc:  # noqa: BLE001 - the tiles are written; the job fails naming the step

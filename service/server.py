@@ -67,8 +67,10 @@ def _check_catalog(cat, spec: JobSpec, limits) -> None:
         if not any(True for _ in cat.files("ok")):
             raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
         if limits is not None:
+            from pointmill.catalog.crs import misplaced_files
+
             try:
-                bbox = catalog_extent(cat, spec.crs)
+                bbox = catalog_extent(cat, spec.crs, misplaced_files(cat, spec.crs))
             except CatalogError as exc:
                 raise SpecError([("catalog", str(exc))]) from None
             errors = limits.check_extent(bbox, spec.tile, spec.cell, field="catalog")

@@ -2,8 +2,9 @@
 and an in-memory double for unit tests. The SQLite backend lives in :mod:`service.sqlstore`,
 the PostgreSQL one in :mod:`service.pgstore` (each holds all of its SQL).
 
-A job is ``queued`` → ``running`` → one of ``succeeded``, ``partial``, ``failed``,
-``cancelled``. Two jobs that are queued or running at the same time may not write the
+A job is ``queued`` → ``running`` → one of ``succeeded``, ``succeeded_with_warnings`` (every
+tile written, some input points left out: see the report's ``lost_files``), ``partial``,
+``failed``, ``cancelled``. Two jobs that are queued or running at the same time may not write the
 same output: :meth:`Store.create_job` and :meth:`Store.claim` refuse with
 :class:`~service.errors.OutputBusyError`.
 
@@ -30,8 +31,8 @@ ACTIVE = (JobState.QUEUED, JobState.RUNNING)
 # allowed state changes; anything else is a JobStateError
 TRANSITIONS: dict[JobState, set[JobState]] = {
     JobState.QUEUED: {JobState.RUNNING, JobState.CANCELLED, JobState.FAILED},
-    JobState.RUNNING: {JobState.SUCCEEDED, JobState.PARTIAL, JobState.FAILED, JobState.CANCELLED,
-                       JobState.QUEUED},
+    JobState.RUNNING: {JobState.SUCCEEDED, JobState.SUCCEEDED_WITH_WARNINGS, JobState.PARTIAL, JobState.FAILED,
+                       JobState.CANCELLED, JobState.QUEUED},
 }
 
 

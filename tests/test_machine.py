@@ -259,3 +259,39 @@ def test_random_failure_storm_every_chunk_accounted_once():
     assert c.done + c.failed == 200
     assert c.done == sum(s is ChunkState.DONE for s in ended.values())
     assert m.state is (JobState.PARTIAL if c.failed else JobState.SUCCEEDED)
+
+
+def test_data_warnings_end_succeeded_with_warnings_never_plain_succeeded():
+    # a chunk that left points of a file out: every tile written, but not plainly "succeeded"
+    m = JobMachine(window=2)
+    m.handle(Start(0.0))
+    feed(m, ["a", "b"])
+    m.handle(ChunkDone("a", 1.0, points=5))
+    out = m.handle(ChunkDone("b", 2.0, points=5, warnings=1))
+    assert of(out, FinishJob) == [FinishJob(JobState.SUCCEEDED_WITH_WARNINGS, m.error)]
+    assert m.state.terminal and m.state.wrote_mosaic and "1 data warning" in m.error
+    # files set aside when the job was prepared count from the start, even if no chunk runs
+    m = JobMachine(window=2, warnings=3)
+    m.handle(Start(0.0))
+    out = feed(m, [], skipped=4)
+    assert m.state is JobState.SUCCEEDED_WITH_WARNINGS and "3 data warning" in m.error
+    # a failed chunk still makes it partial: failures outrank warnings
+    m = JobMachine(window=2, policy=RetryPolicy(max_attempts=1), warnings=1)
+    m.handle(Start(0.0))
+    feed(m, ["a", "b"])
+    m.handle(ChunkDone("a", 1.0))
+    m.handle(ChunkFailed("b", 2.0, "boom"))
+    assert m.state is JobState.PARTIAL
+    # and without any warning it is plain succeeded
+    m = JobMachine(window=1)
+    m.handle(Start(0.0))
+    feed(m, ["a"])
+    m.handle(ChunkDone("a", 1.0, warnings=0))
+    assert m.state is JobState.SUCCEEDED and m.error is None
+
+
+def test_exit_codes_by_state():
+    from pointmill.service.report import exit_code
+
+    assert [exit_code(s) for s in JobState] == [1, 1, 0, 3, 1, 1, 1]
+    assert exit_code("succeeded_with_warnings") == 3 and exit_code("nonsense") == 1

@@ -33,6 +33,8 @@ class FakeTask:
     sleep: float = 0.0
     empty: bool = False
     crash: int = 0  # the first `crash` executions kill the worker process (like a native abort)
+    skip: str | None = None  # an input file the chunk left out (reported in skipped_files)
+    warn: str | None = None  # a chunk warning
 
 
 @dataclass(frozen=True)
@@ -70,8 +72,8 @@ def fake_chunk(task: FakeTask, ctx: FakeContext) -> FakeResult:
     with open(out / f"{task.key}.spans", "a") as f:
         f.write(f"{t0} {time.time()}\n")
     return FakeResult(task.key, 0 if task.empty else 16, time.time() - t0, "empty" if task.empty else "done",
-                      {"read": 0.01, "dtm": 0.02}, ["few ground points"] if task.value == 3 else [],
-                      [("/data/x.laz", "no CRS")] if task.value == 4 else [])
+                      {"read": 0.01, "dtm": 0.02}, [task.warn] if task.warn else [],
+                      [(task.skip, "no CRS")] if task.skip else [])
 
 
 class FakePrepared:
@@ -116,10 +118,18 @@ def run(prepared, client, spec=None, **kw):
 
 @pytest.mark.cluster
 def test_all_chunks_written_and_recorded(client, tmp_path):
+    from dataclasses import replace
+
     tasks = tasks_for(12)
+    tasks[3] = replace(tasks[3], warn="few ground points")
+    tasks[4] = replace(tasks[4], skip="/data/x.laz")
     led = MemoryLedger()
     rep = run(FakePrepared(tasks, tmp_path), client, ledger=led, max_in_flight=3)
-    assert rep.state is JobState.SUCCEEDED and rep.error is None
+    # one chunk left a file out: every tile is written, but not plainly "succeeded"
+    assert rep.state is JobState.SUCCEEDED_WITH_WARNINGS
+    assert rep.error.startswith("every tile was written, but 1 input file(s) lost points, e.g. /data/x.laz")
+    assert rep.lost_files == [{"path": "/data/x.laz", "stage": "read", "kind": "skipped", "points": 0,
+                               "reason": "left out of the chunk: no CRS", "chunks": 1, "first_chunk": tasks[4].key}]
     assert (rep.total, rep.done, rep.failed, rep.skipped, rep.points) == (12, 12, 0, 0, 192)
     for t in tasks:
         assert np.all(np.load(tmp_path / f"{t.key}.npy") == t.value)
@@ -134,7 +144,7 @@ def test_all_chunks_written_and_recorded(client, tmp_path):
     assert rep.skipped_files == [{"chunk": tasks[4].key, "path": "/data/x.laz", "reason": "no CRS"}]
     assert rep.extras == {"transform_ops": ["noop"]}
     d = rep.to_dict()
-    assert d["state"] == "succeeded" and type(rep).from_dict(d) == rep
+    assert d["state"] == "succeeded_with_warnings" and type(rep).from_dict(d) == rep
 
 
 @pytest.mark.cluster
@@ -332,6 +342,10 @@ def test_a_chunk_that_kills_its_workers_does_not_sink_the_job(tmp_path):
                       ledger=led, policy=FAST, max_in_flight=2)
     assert rep.state is JobState.SUCCEEDED, rep.failures
     assert len((tmp_path / f"{tasks[2].key}.runs").read_text().splitlines()) == 3
+    # Dask ran it again twice by itself; the report and the ledger count those attempts too
+    print(rep.retries, rep.lost_attempts, rep.lost_seconds, {r.key: r.attempts for r in led.chunks()})
+    assert (rep.retries, rep.lost_attempts) == (2, 2)
+    assert {r.key: r.attempts for r in led.chunks()} == {t.key: 3 if t is tasks[2] else 1 for t in tasks}
     for t in tasks:
         assert np.all(np.load(tmp_path / f"{t.key}.npy") == t.value)
 

@@ -14,7 +14,8 @@ from laspy.copc import Bounds, CopcReader
 
 from pointmill.errors import UnreadableFileError
 
-from .source import FilePoints, PointSource
+from .las import check_before_decoding
+from .source import FilePoints, PointSource, header_consistent
 
 __all__ = ["read_copc_box", "copc_node_count", "CountingFile", "CopcSource"]
 
@@ -79,7 +80,8 @@ def read_copc_box(path, bounds_native, *, resolution: float | None = None, field
     returns, classification and flags are decompressed (pass ``decompression`` for more fields). ``resolution`` (file units) stops at
     the octree level giving that point spacing (None: full resolution). Returns
     ``{"points": {"x", "y", "z" (float64, absolute), "withheld" (bool), *fields}, "points_read":
-    points decoded, "nodes_read", "bytes_read": bytes read from the file, "file_size"}``.
+    points decoded, "nodes_read", "bytes_read": bytes read from the file, "file_size", "lost": points
+    decoded but left out as inconsistent with the header, by kind}``.
     Raises UnreadableFileError naming the file when it is not a readable COPC file.
     """
     xmin, ymin, xmax, ymax = _bounds2d(bounds_native)
@@ -89,6 +91,7 @@ def read_copc_box(path, bounds_native, *, resolution: float | None = None, field
     stream = CountingFile(path)
     try:
         with CopcReader(stream, close_fd=False, decompression_selection=sel) as reader:
+            check_before_decoding(path, reader.header)
             q = Bounds(mins=np.array([xmin, ymin]), maxs=np.array([xmax, ymax]))
             level = None
             if resolution is not None:
@@ -100,15 +103,17 @@ def read_copc_box(path, bounds_native, *, resolution: float | None = None, field
             # strict box test in float64 (laspy's own filter works on rounded integer bounds)
             x = np.asarray(pts.x, dtype=np.float64)
             y = np.asarray(pts.y, dtype=np.float64)
-            keep = (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax)
-            out = {"x": x[keep], "y": y[keep], "z": np.asarray(pts.z, dtype=np.float64)[keep]}
+            z = np.asarray(pts.z, dtype=np.float64)
+            valid, lost = header_consistent(reader.header, x, y, z)  # counted, never silently dropped
+            keep = (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax) & valid
+            out = {"x": x[keep], "y": y[keep], "z": z[keep]}
             names = set(pts.point_format.dimension_names)
             out["withheld"] = (np.asarray(pts["withheld"], dtype=bool)[keep] if "withheld" in names
                                else np.zeros(int(keep.sum()), bool))
             for f in fields:
                 out[f] = np.asarray(pts[f])[keep]
             return {"points": out, "points_read": int(len(x)), "nodes_read": len(nodes),
-                    "bytes_read": stream.bytes_read, "file_size": size}
+                    "bytes_read": stream.bytes_read, "file_size": size, "lost": lost}
     except UnreadableFileError:
         raise
     except Exception as exc:
@@ -161,5 +166,7 @@ class CopcSource(PointSource):
                 box = (h.mins[0], h.mins[1], h.maxs[0], h.maxs[1])
         res = read_copc_box(path, box)
         a = res["points"]
-        return (FilePoints.kept(a["x"], a["y"], a["z"], a["classification"], a["return_number"],
-                                a["number_of_returns"], a.get("withheld")), int(res["points_read"]))
+        pts = FilePoints.kept(a["x"], a["y"], a["z"], a["classification"], a["return_number"],
+                              a["number_of_returns"], a.get("withheld"))
+        pts.lost = dict(res.get("lost") or {})
+        return pts, int(res["points_read"])

@@ -1,20 +1,22 @@
 """LAS and LAZ files through laspy's ``chunk_iterator``: memory bounded by the chunk read, not the file.
 
 LAZ is decoded by the first available of lazrs (single-threaded: parallelism comes from running
-one chunk per core) and LASzip, laspy's own backends. A LAZ chunk table is checked before the
-native decoder sees it, since a garbled one can make it abort the whole worker process.
+one chunk per core) and LASzip, laspy's own backends. Before the decoder sees a file, its header
+and storage are checked (:mod:`pointmill.catalog.checks`: a garbled LAZ chunk table can make the
+native decoder abort the whole worker process); while decoding, every point is checked against
+the header, and the points decoded must be the points the header claims.
 """
 from __future__ import annotations
-
-import os
-import struct
 
 import laspy
 import numpy as np
 
+from pointmill.catalog.checks import check_laz_chunk_table, header_problems, storage_problems
 from pointmill.errors import UnreadableFileError
 
-from .source import FilePoints, PointSource
+from .source import FilePoints, PointSource, add_lost, header_consistent
+
+__all__ = ["LasSource", "laz_backend", "check_laz_chunk_table", "check_before_decoding", "READ_CHUNK"]
 
 READ_CHUNK = 1_000_000  # points per chunk_iterator step
 LAZ_BACKENDS = (laspy.LazBackend.Lazrs, laspy.LazBackend.Laszip)  # in order of preference
@@ -28,31 +30,12 @@ def laz_backend():
     return None
 
 
-def check_laz_chunk_table(path: str, header: laspy.LasHeader) -> None:
-    """Refuse a LAZ file whose chunk table is implausible, before the decoder sees it.
-
-    A garbled chunk table can make the native decoder try to allocate tens of GB and abort
-    the whole worker process, which no Python exception handler can catch.
-    """
-    size = os.path.getsize(path)
-    start = header.offset_to_point_data
-    with open(path, "rb") as f:
-        f.seek(start)
-        raw = f.read(8)
-        if len(raw) < 8:
-            raise UnreadableFileError(path, "truncated: no LAZ chunk table offset after the header")
-        (table,) = struct.unpack("<q", raw)
-        if table == -1:  # written at the end by streaming writers
-            f.seek(size - 8)
-            (table,) = struct.unpack("<q", f.read(8))
-        if not (start + 8 <= table <= size - 8):
-            raise UnreadableFileError(path, f"corrupt LAZ: chunk table offset {table} outside the file ({size} bytes)")
-        f.seek(table)
-        version, n_chunks = struct.unpack("<II", f.read(8))
-    n_points = int(header.point_count)
-    if version != 0 or n_chunks < 1 or n_chunks > max(1, n_points):
-        raise UnreadableFileError(path, f"corrupt LAZ: chunk table says {n_chunks} chunks (version {version}) "
-                                        f"for {n_points} points")
+def check_before_decoding(path: str, header) -> None:
+    """Raise :class:`UnreadableFileError` naming the file when its header cannot describe its points or
+    the file cannot hold them (the scan's checks, again: the catalogue may predate them)."""
+    problems = header_problems(header) or storage_problems(path, header)
+    if problems:
+        raise UnreadableFileError(path, "; ".join(problems))
 
 
 def _withheld(points):
@@ -78,21 +61,36 @@ class LasSource(PointSource):
     def read(self, path: str, box=None) -> tuple[FilePoints, int]:
         parts = []
         n_read = 0
+        lost: dict = {}
         try:
             with laspy.open(path, laz_backend=laz_backend()) as reader:
-                if reader.header.are_points_compressed:
-                    if not laspy.LazBackend.detect_available():
-                        raise UnreadableFileError(path, "LAZ file, but no LAZ backend is installed "
-                                                        "(pip install 'laspy[lazrs]')")
-                    check_laz_chunk_table(path, reader.header)
+                header = reader.header
+                if header.are_points_compressed and not laspy.LazBackend.detect_available():
+                    raise UnreadableFileError(path, "LAZ file, but no LAZ backend is installed "
+                                                    "(pip install 'laspy[lazrs]')")
+                check_before_decoding(path, header)
                 for pts in reader.chunk_iterator(READ_CHUNK):
                     n_read += len(pts)
-                    part = FilePoints.kept(pts.x, pts.y, pts.z, pts.classification, pts.return_number,
-                                           pts.number_of_returns, _withheld(pts), box)
+                    x, y, z = (np.asarray(a, np.float64) for a in (pts.x, pts.y, pts.z))
+                    valid, bad = header_consistent(header, x, y, z)
+                    add_lost(lost, bad)
+                    part = FilePoints.kept(x, y, z, pts.classification, pts.return_number,
+                                           pts.number_of_returns, _withheld(pts), box, valid)
                     if len(part):
                         parts.append(part)
+                claimed = int(header.point_count)
         except UnreadableFileError:
             raise
         except (OSError, ValueError, RuntimeError, laspy.errors.LaspyException) as exc:
             raise UnreadableFileError(path, f"cannot decode points: {type(exc).__name__}: {exc}") from exc
-        return FilePoints.concat(parts), n_read
+        if n_read != claimed:
+            raise UnreadableFileError(path, f"decoded {n_read:,} points, but the header claims {claimed:,}: "
+                                            f"truncated, or a wrong point count")
+        if n_read and sum(lost.values()) >= n_read:
+            raise UnreadableFileError(path, f"none of its {n_read:,} points is usable: " + ", ".join(
+                f"{n:,} {k.replace('_', ' ')}" for k, n in sorted(lost.items())))
+        out = FilePoints.concat(parts)
+        if not parts:
+            out = FilePoints.empty()
+        out.lost = lost
+        return out, n_read

@@ -69,6 +69,7 @@ class ChunkResult:
     points_read: int = 0
     worker: str = ""
     transforms: dict[str, str] = field(default_factory=dict)
+    lost: list[dict] = field(default_factory=list)  # files whose decoded points were partly left out (reader)
 
 
 @dataclass
@@ -198,8 +199,17 @@ def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
     return ChunkResult(
         key=task.key, points=n_tile, seconds=time.perf_counter() - t0,
         status="done" if n_tile else "empty", timings=timings, points_read=stats["points_read"],
+        warnings=_product_warnings(ctx, tiles, n_tile),
         worker=f"{socket.gethostname()}:{os.getpid()}", transforms=stats["transforms"],
+        lost=stats.get("lost", []),
     )
+
+
+def _product_warnings(ctx: JobContext, tiles: dict, n_tile: int) -> list[str]:
+    """What a chunk with points in its tile could not make (the report's ``warnings``)."""
+    if not n_tile or "dtm" not in tiles or not np.isnan(tiles["dtm"]).all():
+        return []
+    return [f"no ground point in the chunk (ground method {ctx.ground_method!r}): its DTM and CHM are empty"]
 
 
 def _empty_layers(ctx: JobContext) -> dict[str, np.ndarray]:

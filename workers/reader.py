@@ -19,7 +19,7 @@ from pointmill.errors import CRSError, UnreadableFileError
 
 from .chunk import PointChunk
 from .las import LasSource
-from .source import FIELDS, FilePoints, PointSource, in_box
+from .source import FIELDS, LOST_KINDS, FilePoints, PointSource, in_box
 
 log = logging.getLogger(__name__)
 
@@ -144,8 +144,18 @@ def read_file_points(ref: FileRef, box, mosaic_crs: str, plan=None, *, cache: Fi
             pts.x, pts.y, pts.z = apply_transform(plan, pts.x, pts.y, pts.z)
         except CRSError as exc:
             raise CRSError(f"{ref.path}: {exc}") from None
-        pts = pts.select(in_box(pts.x, pts.y, box))
+        placed = np.isfinite(pts.x) & np.isfinite(pts.y) & np.isfinite(pts.z)
+        n_bad = int(len(placed) - placed.sum())
+        pts = pts.select(in_box(pts.x, pts.y, box) & placed)
+        if n_bad:  # PROJ gives inf outside an operation's domain: counted, not silently dropped
+            pts.lost["not_transformable"] = pts.lost.get("not_transformable", 0) + n_bad
     return pts, n_read
+
+
+def lost_entries(path: str, lost: dict) -> list[dict]:
+    """Report entries (path, kind, points, reason) of one file's lost points."""
+    return [{"path": str(path), "kind": k, "points": int(n), "reason": f"{int(n):,} {LOST_KINDS.get(k, k)}"}
+            for k, n in sorted(lost.items()) if n]
 
 
 def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: FileCache | None = CACHE,
@@ -155,18 +165,21 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
     ``transforms`` maps each source CRS (a file's ``crs_wkt``) to the plan chosen for it when
     the job was prepared. Raises :class:`UnreadableFileError` naming the file when one cannot be
     decoded, :class:`CRSError` naming it when its points cannot be transformed. Returns the chunk
-    and read statistics (points read, per-file operation applied).
+    and read statistics (points read, per-file operation applied, ``lost``: one entry per file
+    whose decoded points were partly left out, :data:`~workers.source.LOST_KINDS`).
     """
     ox, oy = task.tile_bounds[0], task.tile_bounds[1]
     plans = dict(transforms or {})
     parts = []
-    stats = {"points_read": 0, "transforms": {}}
+    stats = {"points_read": 0, "transforms": {}, "lost": []}
     for ref in task.files:
         plan = plans.get(ref.crs_wkt)
         pts, n_read = read_file_points(ref, task.bounds, mosaic_crs, plan, cache=cache, sources=sources)
         stats["points_read"] += n_read
         if plan is not None and not plan.noop:
             stats["transforms"][ref.path] = plan.pipeline
+        if pts is not None and pts.lost:
+            stats["lost"].extend(lost_entries(ref.path, pts.lost))
         if pts is not None and len(pts):
             parts.append(pts)
     if not parts:

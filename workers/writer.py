@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import uuid
 from dataclasses import dataclass, field
 
@@ -40,6 +41,8 @@ from pointmill.catalog.grid import MosaicLayout
 
 from .overviews import level_shapes, parse_reduction
 from .store import MosaicStore, open_store
+
+log = logging.getLogger(__name__)
 
 BASE_LAYERS = {
     "dsm": ("Digital surface model: highest return per cell, small holes filled", "m", "max"),
@@ -230,6 +233,8 @@ def create_mosaic(path, layout: MosaicLayout, crs_wkt: str, arrays: list[ArraySp
         if a.grid not in by_grid:
             raise PointmillError(f"array {a.name}: unknown grid {a.grid!r}")
         parse_reduction(a.reduction)
+    if store.exists() and not overwrite and is_stub(store):
+        overwrite = True  # a creation that never finished: nothing of it is worth keeping
     if store.exists() and not overwrite:
         g = zarr.open_group(store.zarr(), mode="r+", use_consolidated=False)
         old = g.attrs.get("pointmill:layout")
@@ -254,9 +259,32 @@ def create_mosaic(path, layout: MosaicLayout, crs_wkt: str, arrays: list[ArraySp
         return str(g.attrs.get("pointmill:mosaic_id", ""))
     if store.exists():
         store.remove()
+    try:
+        return _create_new(store, layout, layout_attrs, crs_wkt, arrays, all_grids, attrs, zarr_format)
+    except BaseException:
+        # never leave a stub that a rerun would take for a mosaic (its layout is written last)
+        try:
+            store.remove()
+        except Exception as exc:  # noqa: BLE001 - the original error is the one to report
+            log.error("could not remove the unfinished mosaic %s: %s", store, exc)
+        raise
+
+
+def is_stub(path) -> bool:
+    """Whether ``path`` holds a mosaic whose creation never finished (a process killed while creating
+    it): a group marked ``pointmill:creating`` without the ``pointmill:layout`` written last."""
+    store = open_store(path) if not isinstance(path, MosaicStore) else path
+    try:
+        attrs = dict(zarr.open_group(store.zarr(read_only=True), mode="r", use_consolidated=False).attrs)
+    except Exception:  # noqa: BLE001 - not a Zarr group
+        return False
+    return "pointmill:creating" in attrs and "pointmill:layout" not in attrs
+
+
+def _create_new(store, layout, layout_attrs, crs_wkt, arrays, all_grids, attrs, zarr_format) -> str:
     fmt = zarr_format
     crs = _crs_attrs(crs_wkt)
-    g = zarr.open_group(store.zarr(), mode="w", zarr_format=fmt)
+    g = zarr.open_group(store.zarr(), mode="w", zarr_format=fmt, attributes={"pointmill:creating": True})
     grid_records = {}
     for gs in all_grids:
         levels = _level_geometry(layout.bounds, gs.cell, gs.chunk)
@@ -271,7 +299,6 @@ def create_mosaic(path, layout: MosaicLayout, crs_wkt: str, arrays: list[ArraySp
     xmin, ymin, xmax, ymax = layout.bounds
     g.attrs.update({
         "spatial:bbox": [xmin, ymin, xmax, ymax],
-        "pointmill:layout": layout_attrs,
         "pointmill:mosaic_id": mosaic_id,
         "pointmill:format": {"version": FORMAT_VERSION, "zarr_format": fmt},
         "pointmill:grids": grid_records,
@@ -279,6 +306,9 @@ def create_mosaic(path, layout: MosaicLayout, crs_wkt: str, arrays: list[ArraySp
         **(attrs or {}),
     })
     _create_arrays(g, arrays, grid_records, crs, fmt)
+    # last: what makes it a mosaic (service.modes.output_state); until then it is a stub (is_stub)
+    g.attrs["pointmill:layout"] = layout_attrs
+    del g.attrs["pointmill:creating"]
     consolidate(store)
     return mosaic_id
 
@@ -372,31 +402,102 @@ class MosaicWriter:
             self._group = g
         return self._group
 
+    def _array(self, name: str):
+        arr = self._arrays.get(name)
+        if arr is None:
+            g = self.group
+            if name not in g.attrs["pointmill:arrays"]:
+                raise PointmillError(f"mosaic {self.path} has no layer {name!r}")
+            arr = self._arrays[name] = g[array_path(g, name)]
+        return arr
+
+    def _tile_index(self, arr, ti: int, tj: int, ndim: int):
+        ny_tile, nx_tile = arr.chunks[-2], arr.chunks[-1]
+        col0 = (ti - self.layout.ti0) * nx_tile
+        row0 = (self.layout.tj1 - tj) * ny_tile
+        return (slice(None),) * (ndim - 2) + (slice(row0, row0 + ny_tile), slice(col0, col0 + nx_tile))
+
     def write_tile(self, ti: int, tj: int, layers: dict[str, np.ndarray]) -> None:
-        """Write one tile's cells of each layer. Arrays with extra leading dims (e.g. direction)
-        are written whole along those dims; spatial dims are the last two."""
+        """Write one tile's cells of each layer, all of them or none.
+
+        Arrays with extra leading dims (e.g. direction) are written whole along those dims;
+        spatial dims are the last two. The data layers go first and the flag layers (uint8:
+        ``dtm_filled``, the masks) last, so a tile is never flagged over data that is not there;
+        a flag never claims data where the DTM is NaN (:func:`consistent_layers`). On any failure
+        (a full disk, a lost object store) every layer of the tile, flags included, is reset to
+        nodata before the error goes on: a tile is whole or empty, never half written. (A process
+        killed mid-write leaves whatever it wrote, but its chunk is never recorded done, and the
+        next attempt rewrites every layer; the driver resets a tile that fails for good.)
+        """
+        layers = consistent_layers(layers)
         writes = []
         for name, data in layers.items():
-            arr = self._arrays.get(name)
-            if arr is None:
-                g = self.group
-                if name not in g.attrs["pointmill:arrays"]:
-                    raise PointmillError(f"mosaic {self.path} has no layer {name!r}")
-                arr = self._arrays[name] = g[array_path(g, name)]
+            arr = self._array(name)
             ny_tile, nx_tile = arr.chunks[-2], arr.chunks[-1]
             if data.shape[-2:] != (ny_tile, nx_tile):
                 raise ValueError(f"layer {name}: tile of shape {data.shape[-2:]}, expected {(ny_tile, nx_tile)}")
-            col0 = (ti - self.layout.ti0) * nx_tile
-            row0 = (self.layout.tj1 - tj) * ny_tile
-            index = (slice(None),) * (data.ndim - 2) + (slice(row0, row0 + ny_tile), slice(col0, col0 + nx_tile))
-            writes.append((arr, index, np.ascontiguousarray(data.astype(arr.dtype, copy=False))))
-        # one batch on zarr's event loop: the chunks are encoded and stored concurrently
-        # (each layer is its own Zarr chunk, so the writes are independent)
-        if _zarr_sync is not None and all(hasattr(a, "async_array") for a, _, _ in writes):
-            _zarr_sync(_write_all(writes))
-        else:  # pragma: no cover - older zarr: one after the other
-            for arr, index, data in writes:
-                arr[index] = data
+            writes.append((arr, self._tile_index(arr, ti, tj, data.ndim),
+                           np.ascontiguousarray(data.astype(arr.dtype, copy=False))))
+        flags = [w for w in writes if w[0].dtype == np.uint8]
+        data = [w for w in writes if w[0].dtype != np.uint8]
+        try:
+            _store_writes(data)
+            _store_writes(flags)
+        except BaseException:
+            try:
+                self.clear_tile(ti, tj)
+            except Exception as exc:  # noqa: BLE001 - the original error is the one to report
+                log.error("tile %d,%d of %s could not be reset to nodata after a failed write: %s", ti, tj,
+                          self.path, exc)
+            raise
+
+    def clear_tile(self, ti: int, tj: int) -> None:
+        """Reset every array of the mosaic to nodata over tile (ti, tj): its Zarr chunks are deleted
+        (each tile is exactly one chunk of every array, and a missing chunk reads as the fill value)."""
+        g = self.group
+        paths = []
+        for name in g.attrs["pointmill:arrays"]:
+            arr = self._array(name)
+            lead = (0,) * (arr.ndim - 2)
+            row = self.layout.tj1 - tj
+            col = ti - self.layout.ti0
+            paths.append(arr.async_array.store_path / arr.metadata.encode_chunk_key(lead + (row, col)))
+        if _zarr_sync is not None:
+            _zarr_sync(_delete_all(paths))
+        else:  # pragma: no cover - older zarr
+            for p in paths:
+                p.delete_sync()
+
+
+def consistent_layers(layers: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """The layers of one tile with flags that never claim data that is not there: ``dtm_filled``
+    is 255 (no data) wherever the DTM is NaN (a chunk without ground points, e.g. ``method =
+    'existing'`` on unclassified files, interpolates nothing and fills nothing)."""
+    if "dtm" in layers and DTM_FILLED in layers:
+        nan = np.isnan(layers["dtm"])
+        if nan.any():
+            layers = dict(layers)
+            layers[DTM_FILLED] = np.where(nan, np.uint8(255), layers[DTM_FILLED]).astype(layers[DTM_FILLED].dtype)
+    return layers
+
+
+def _store_writes(writes) -> None:
+    if not writes:
+        return
+    # one batch on zarr's event loop: the chunks are encoded and stored concurrently
+    # (each layer is its own Zarr chunk, so the writes are independent)
+    if _zarr_sync is not None and all(hasattr(a, "async_array") for a, _, _ in writes):
+        _zarr_sync(_write_all(writes))
+    else:  # pragma: no cover - older zarr: one after the other
+        for arr, index, data in writes:
+            arr[index] = data
+
+
+async def _delete_all(paths) -> None:
+    results = await asyncio.gather(*(p.delete() for p in paths), return_exceptions=True)
+    errors = [r for r in results if isinstance(r, BaseException) and not isinstance(r, FileNotFoundError)]
+    if errors:
+        raise errors[0]
 
 
 async def _write_all(writes) -> None:

@@ -5,7 +5,7 @@ import * as maplibregl from '/static/vendor/maplibre-gl-6.22.0/maplibre-gl.mjs';
 
 const TOKEN_KEY = 'pointmill.token';
 const ACTIVE = new Set(['queued', 'running']);
-const HAS_MAP = new Set(['running', 'succeeded', 'partial', 'failed', 'cancelled']);
+const HAS_MAP = new Set(['running', 'succeeded', 'succeeded_with_warnings', 'partial', 'failed', 'cancelled']);
 const NAMES = {dsm: 'DSM', dtm: 'DTM', chm: 'CHM', lambda_p: 'λp', lambda_f_mean: 'λf (mean)', lambda_f: 'λf'};
 const $ = (id) => document.getElementById(id);
 
