@@ -198,6 +198,15 @@ class Service:
     # -- Dask ----------------------------------------------------------------------------------
     def dask_client(self):
         with self._client_lock:
+            if self._client is not None and self._own_cluster is None and self._client.status != "running":
+                # the scheduler went away (a job failed on it): the next job connects again
+                log.warning("the Dask client of %s is %s; connecting again", self.settings.scheduler,
+                            self._client.status)
+                try:
+                    self._client.close(timeout=5)
+                except Exception:  # noqa: BLE001 - it is gone either way
+                    pass
+                self._client = None
             if self._client is None:
                 from distributed import Client
 

@@ -127,7 +127,8 @@ def reference(corpus, service):
     """Clean runs: of all nine tiles, and of the eight without the centre one."""
     full, _ = run_case(service, make_case(corpus, "ref_all"))
     without, _ = run_case(service, make_case(corpus, "ref_without_centre", drop=(CENTRE,)))
-    assert full.state.value == without.state.value == "succeeded"
+    for r in (full, without):
+        assert r.state.value == "succeeded", (r.error, (r.report or {}).get("failures", [])[:1])
     return {"all": Path(full.output), "without": Path(without.output), "layout": full.report["extras"]["layout"]}
 
 
@@ -339,3 +340,68 @@ def test_decoding_checks_a_file_changed_after_the_scan(corpus, tmp_path):
     p.write_bytes(patched(data, "<d", MAX_X, xmin - 1.0))  # max x below min x ... inverted
     with pytest.raises(UnreadableFileError, match="header bounds are inverted"):
         src.read(str(p))
+
+
+# -- a full disk -------------------------------------------------------------------------------------
+def tiles_of(a: dict, n: int = 100):
+    """{(row, col): {layer: cells}} of the base layers of a mosaic's arrays."""
+    rows, cols = a["dtm"].shape[0] // n, a["dtm"].shape[1] // n
+    return {(r, c): {k: a[k][r * n:(r + 1) * n, c * n:(c + 1) * n] for k in ("dsm", "dtm", "chm", "dtm_filled")}
+            for r in range(rows) for c in range(cols)}
+
+
+@pytest.fixture
+def tmpfs(corpus):
+    import os
+    import subprocess
+
+    mnt = corpus / "diskfull" / "mnt"
+    mnt.mkdir(parents=True)
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=800k", "tmpfs", str(mnt)], capture_output=True)
+    if r.returncode:
+        pytest.skip(f"cannot mount a tmpfs here: {r.stderr.decode().strip()}")
+    try:
+        yield mnt
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)])
+
+
+def test_disk_full_during_writes_leaves_whole_tiles_or_none_then_resumes(service, corpus, reference, tmpfs):
+    """The mosaic on an 800 KiB tmpfs, which fills up about halfway through the tiles. Every tile
+    is then whole (equal to the clean run in every layer) or nodata in every layer, flags
+    included; the errors say why; once there is room, mode = 'resume' finishes it, equal to the
+    clean run array by array."""
+    import subprocess
+
+    folder = make_case(corpus, "diskfull/in")
+    db, _, _ = scan_case(folder)
+    spec = {"catalog": str(db), "output": str(tmpfs / "m.zarr"), "crs": "EPSG:2154", "tile": 100.0, "cell": 1.0,
+            "noise": {"enabled": False}}
+
+    def run_to_end(s):
+        job = service.submit(s)
+        while not (rec := service.store.get_job(job.id)).state.terminal:
+            time.sleep(0.05)
+        assert service.health()["status"] == "ok"
+        return rec
+
+    rec = run_to_end(spec)
+    assert rec.state.value in ("partial", "failed"), rec.state
+    assert rec.report["failed"] >= 1 and "No space left on device" in rec.report["failures"][0]["error"]
+    got, ref = tiles_of(arrays(tmpfs / "m.zarr")), tiles_of(arrays(reference["all"]))
+    whole = empty = 0
+    for t, layers in got.items():
+        same = [np.array_equal(layers[k], ref[t][k], equal_nan=True) for k in layers]
+        blank = [(layers[k] == 255).all() if k == "dtm_filled" else np.isnan(layers[k]).all() for k in layers]
+        assert all(same) or all(blank), (t, same, blank)
+        whole += all(same)
+        empty += all(blank)
+    assert whole >= 1 and empty >= 1 and whole + empty == 9
+    assert empty == rec.report["failed"]
+    subprocess.run(["mount", "-o", "remount,size=64m", str(tmpfs)], check=True)
+    rec = run_to_end({**spec, "mode": "resume"})
+    assert rec.state.value == "succeeded", rec.error
+    assert rec.report["skipped"] == whole  # the whole tiles were kept
+    assert_same_mosaic(tmpfs / "m.zarr", reference["all"])
