@@ -89,10 +89,9 @@ def check_mode(spec: JobSpec) -> str:
 def replace_output(output: str) -> None:
     """Delete the mosaic at ``output``: renamed aside first (atomic), then removed."""
     if "://" in output:
-        import fsspec
+        from pointmill.workers.store import open_store
 
-        fs, path = fsspec.core.url_to_fs(output)
-        fs.rm(path, recursive=True)
+        open_store(output).remove()
         return
     p = Path(output)
     trash = p.with_name(f".{p.name}.replaced-{os.getpid()}-{threading.get_ident()}")

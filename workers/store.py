@@ -74,6 +74,12 @@ class MosaicStore:
         fs, root = self._fs()
         if fs.exists(root):
             fs.rm(root, recursive=True)
+        # fsspec file systems are shared per process and cache listings, Zarr's (asynchronous) one
+        # apart from this one; s3fs forgets the removed prefix but not the listings below it, which
+        # would then claim objects that are gone (a mosaic made again at the same URL would find its
+        # old groups "existing")
+        fs.invalidate_cache()
+        self.zarr().fs.invalidate_cache()
 
     def gdal(self, array: str = "") -> str:
         """GDAL's name of ``array`` (a path inside the mosaic, e.g. ``"dtm"`` or ``"morphology/lambda_p"``)."""
