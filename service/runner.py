@@ -4,7 +4,9 @@
 futures in flight, tasks pulled from the plan only as slots free up), feeds each completion
 back to the machine as an event, and records the ledger: a chunk is ``done`` only after its
 task returned, which is only after its tile was written. Chunks the ledger already holds as
-complete with the same input fingerprint are skipped (resume). Jobs normally start from
+complete with the same input fingerprint are skipped (resume). Attempts that Dask reruns by
+itself after a worker died are counted (:class:`_AttemptTracker`); a client that lost its
+scheduler ends the job ``failed`` (:class:`_SchedulerWatch`). Jobs normally start from
 :func:`pointmill.service.jobs.run`, which also stores the report.
 """
 from __future__ import annotations

@@ -405,3 +405,24 @@ def test_disk_full_during_writes_leaves_whole_tiles_or_none_then_resumes(service
     assert rec.state.value == "succeeded", rec.error
     assert rec.report["skipped"] == whole  # the whole tiles were kept
     assert_same_mosaic(tmpfs / "m.zarr", reference["all"])
+
+
+def test_pointmill_run_exits_3_and_names_the_file(service, corpus, reference, capsys):
+    """The command line on the NaN-offset case: exit code 3 (succeeded_with_warnings), the file named."""
+    import json
+
+    from pointmill.service.cli import main
+
+    folder = make_case(corpus, "cli/in", drop=(CENTRE,),
+                       add={CENTRE: patched(centre_bytes(corpus), "<d", X_OFFSET, math.nan)})
+    db, _, _ = scan_case(folder)
+    job = corpus / "cli" / "job.toml"
+    job.write_text(f'catalog = "{db}"\noutput = "{corpus / "cli" / "m.zarr"}"\ncrs = "EPSG:2154"\ntile = 100.0\n'
+                   f'cell = 1.0\n[noise]\nenabled = false\n')
+    address = service.dask_client().scheduler.address
+    rc = main(["run", str(job), "--scheduler", address, "--quiet", "--report", str(corpus / "cli" / "r.json")])
+    out = capsys.readouterr().out
+    assert rc == 3, out
+    assert "state: succeeded_with_warnings" in out and f"points lost (scan) {folder / CENTRE}: x offset is nan" in out
+    assert json.loads((corpus / "cli" / "r.json").read_text())["lost_files"][0]["path"] == str(folder / CENTRE)
+    assert_same_mosaic(corpus / "cli" / "m.zarr", reference["without"])

@@ -227,3 +227,14 @@ def test_served_job_stores_its_report_in_the_mosaic(tmp_path, dask_client):
     attr = zarr.open_group(str(tmp_path / "served.zarr"), mode="r").attrs["pointmill:report"]
     assert attr["job_id"] == job.id and attr["state"] == "succeeded" and attr["done"] == 4
     assert attr["points"] == stored["points"] > 0 and attr["extras"]["layout"] == stored["extras"]["layout"]
+
+
+def test_job_status_knows_succeeded_with_warnings():
+    from pointmill.service.client import TERMINAL, JobStatus
+
+    w = JobStatus("j", "succeeded_with_warnings", {"error": "every tile was written, but 1 input file(s) lost points"})
+    assert w.done and w.succeeded and w.warnings and "lost points" in w.error
+    assert JobStatus("j", "succeeded").succeeded and not JobStatus("j", "succeeded").warnings
+    assert not JobStatus("j", "partial").succeeded and JobStatus("j", "partial").done
+    assert not JobStatus("j", "running").done
+    assert set(TERMINAL) == {s.value for s in JobState if s.terminal}

@@ -61,6 +61,20 @@ def test_job_lifecycle(store, tmp_path):
     assert JobRecord.from_dict(done.to_dict()) == done
 
 
+def test_succeeded_with_warnings_is_a_final_state_of_every_backend(store, tmp_path):
+    j = store.create_job(SPEC, output=str(tmp_path / "w.zarr"))
+    store.claim(j.id)
+    report = {"state": "succeeded_with_warnings", "lost_files": [{"path": "/d/a.laz", "stage": "scan", "points": 9}]}
+    done = store.set_state(j.id, JobState.SUCCEEDED_WITH_WARNINGS, error="1 input file(s) lost points", report=report)
+    assert done.state is JobState.SUCCEEDED_WITH_WARNINGS and done.finished_at and done.report == report
+    assert [x.id for x in store.list_jobs([JobState.SUCCEEDED_WITH_WARNINGS])] == [j.id]
+    assert store.list_jobs([JobState.SUCCEEDED]) == []
+    with pytest.raises(JobStateError, match="succeeded_with_warnings; it cannot become running"):
+        store.set_state(j.id, JobState.RUNNING)
+    # the output is free again: the state is final
+    store.create_job(SPEC, output=str(tmp_path / "w.zarr"))
+
+
 def test_claim_is_fifo_and_resumes_running(store, tmp_path):
     a = store.create_job(SPEC, output=str(tmp_path / "a.zarr"))
     b = store.create_job(SPEC, output=str(tmp_path / "b.zarr"))

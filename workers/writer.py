@@ -9,7 +9,9 @@ Layout (one grid per group, each with its own single grid mapping; overview leve
 
 Every raster array is chunked one tile per Zarr chunk (on every grid and level), so each
 chunk task writes exactly one Zarr chunk per base array: writers never overlap and no lock is
-needed; writing a tile again overwrites it whole (idempotent).
+needed; writing a tile again overwrites it whole (idempotent), and a tile is written all or
+nothing (:meth:`MosaicWriter.write_tile`). A mosaic is a mosaic once its ``pointmill:layout``
+is written, last; until then it is a stub (:func:`is_stub`) that a rerun replaces.
 
 The default encoding is **Zarr v2** (zstd), which GDAL ≥ 3.4 (Debian's 3.6, QGIS 3.22), the
 GDAL in the rasterio wheels and xarray all read; zarr-python's Zarr v3 needs GDAL ≥ 3.11
