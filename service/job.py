@@ -331,7 +331,7 @@ def _lost_before_reading(catalog: Catalog, spec: JobSpec, layout, buffer: float,
 
     whole = spec.area is None and spec.mode != "incremental"
     cands = [(r, "scan", r.reason or "quarantined") for r in catalog.files("quarantined")
-             if catalog.duplicate_of(r.id) is None]
+             if catalog.duplicate_of(r.id) is None and r.reason != "file holds no points"]
     cands += [(catalog.get(i), "plan", why) for i, why in sorted(misplaced.items())]
     out = []
     for r, stage, reason in cands:
