@@ -67,8 +67,10 @@ def _check_catalog(cat, spec: JobSpec, limits) -> None:
         if not any(True for _ in cat.files("ok")):
             raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
         if limits is not None:
+            from pointmill.catalog.crs import misplaced_files
+
             try:
-                bbox = catalog_extent(cat, spec.crs)
+                bbox = catalog_extent(cat, spec.crs, misplaced_files(cat, spec.crs))
             except CatalogError as exc:
                 raise SpecError([("catalog", str(exc))]) from None
             errors = limits.check_extent(bbox, spec.tile, spec.cell, field="catalog")
@@ -196,6 +198,15 @@ class Service:
     # -- Dask ----------------------------------------------------------------------------------
     def dask_client(self):
         with self._client_lock:
+            if self._client is not None and self._own_cluster is None and self._client.status != "running":
+                # the scheduler went away (a job failed on it): the next job connects again
+                log.warning("the Dask client of %s is %s; connecting again", self.settings.scheduler,
+                            self._client.status)
+                try:
+                    self._client.close(timeout=5)
+                except Exception:  # noqa: BLE001 - it is gone either way
+                    pass
+                self._client = None
             if self._client is None:
                 from distributed import Client
 
