@@ -195,6 +195,13 @@ class Catalog:
         return {p: (s, m, st) for p, s, m, st in
                 self.conn.execute("SELECT path, size, mtime, status FROM files WHERE status != 'removed'")}
 
+    def crs_dependent_paths(self) -> set[str]:
+        """Paths of the files (not removed, no CRS assigned) whose usable CRS depends on an ``--assume-crs``:
+        those that took the assumed CRS, and those quarantined (maybe for want of one)."""
+        return {p for (p,) in self.conn.execute(
+            "SELECT path FROM files WHERE status != 'removed' AND (assigned_crs IS NULL OR assigned_crs = '') "
+            "AND (crs_source = 'assumed' OR status = 'quarantined')")}
+
     # -- history (incremental updates) ----------------------------------------------
     def _snapshot(self, file_id: int, scan_id: int | None):
         """Remember file ``file_id``'s state before ``scan_id`` changes it (the first change per scan wins)."""

@@ -178,11 +178,15 @@ class ScanResult:
 
 def scan(catalog: Catalog, paths: Iterable[str | Path], *, assume_crs: str | None = None,
          detect_removed: bool = True, threads: int = 4,
-         progress: Callable[[int, int], None] | None = None) -> ScanResult:
+         progress: Callable[[int, int], None] | None = None, reassess_crs: bool | None = None) -> ScanResult:
     """Scan ``paths`` into ``catalog``. Only new or changed files (size, mtime) are read.
 
     ``detect_removed`` marks as removed the known files under the scanned roots that no
     longer exist. ``progress(done, total)`` is called as files are examined.
+    ``reassess_crs`` (default: when ``assume_crs`` is given) also re-reads the headers of
+    unchanged files whose CRS came from an earlier ``--assume-crs`` or that are quarantined, so
+    that this scan's ``assume_crs`` (or its absence) applies to every file it names; such a file
+    counts as changed only when its CRS or status does.
     """
     roots = [str(Path(p).resolve()) for p in paths]
     files = list(iter_lidar_files(paths))
@@ -190,13 +194,23 @@ def scan(catalog: Catalog, paths: Iterable[str | Path], *, assume_crs: str | Non
     scan_id = catalog.begin_scan(roots)
     result = ScanResult(scan_id)
 
+    if reassess_crs is None:
+        reassess_crs = assume_crs is not None
+    recheck = catalog.crs_dependent_paths() if reassess_crs else set()
+    from .vpc import vpc_crs_hints
+
+    hints = vpc_crs_hints(paths)  # CRS a .vpc states for its members, used like --assume-crs
+
     todo, seen = [], []
     for p in files:
         sp = str(p)
         st = p.stat()
         old = known.get(sp)
         if old and old[0] == st.st_size and abs(old[1] - st.st_mtime) < 1e-6 and old[2] != "removed":
-            seen.append(sp)
+            if sp in recheck and _crs_judged_otherwise(catalog.by_path(sp), p, hints.get(sp) or assume_crs):
+                todo.append(p)
+            else:
+                seen.append(sp)
         else:
             todo.append(p)
     result.unchanged = len(seen)
@@ -204,9 +218,6 @@ def scan(catalog: Catalog, paths: Iterable[str | Path], *, assume_crs: str | Non
     _backfill_acquisition(catalog, seen)
 
     assigned = {r.path: r.assigned_crs for r in catalog.files(status=None) if r.assigned_crs}
-    from .vpc import vpc_crs_hints
-
-    hints = vpc_crs_hints(paths)  # CRS a .vpc states for its members, used like --assume-crs
 
     def work(p):
         rec = read_header_record(p, hints.get(str(p)) or assume_crs, assigned.get(str(p)))
@@ -240,6 +251,20 @@ def scan(catalog: Catalog, paths: Iterable[str | Path], *, assume_crs: str | Non
     catalog.commit()
     catalog.finish_scan(scan_id, result.counts())
     return result
+
+
+def _crs_judged_otherwise(old, path: Path, assume_crs: str | None) -> bool:
+    """Whether ``path``'s header, read with ``assume_crs``, gives another CRS or status than ``old`` records."""
+    if old is None:
+        return True
+    try:
+        rec = read_header_record(path, assume_crs)
+    except OSError:
+        return True
+    if rec.get("status") == "ok" and lonlat_box(rec.get("crs_wkt"), (rec["xmin"], rec["ymin"], rec["xmax"],
+                                                                     rec["ymax"])) is None:
+        rec.update(status="quarantined", reason="bounds cannot be transformed out of the file's CRS")
+    return (rec.get("status"), rec.get("crs_wkt"), rec.get("reason")) != (old.status, old.crs_wkt, old.reason)
 
 
 def _backfill_acquisition(catalog: Catalog, paths: list[str]) -> None:

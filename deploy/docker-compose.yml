@@ -1,7 +1,8 @@
 # A Dask scheduler, N single-threaded workers and the pointmill service, on one host.
 #
 #   docker compose -f deploy/docker-compose.yml up --build --scale worker=4
-#   pointmill token ci --tokens-file deploy/tokens.json     # then restart the service
+#   pointmill token ci --tokens-file deploy/tokens.json     # untracked; then restart the service (a bind-mounted
+#                                                           # file keeps the old copy when the file is replaced)
 #   POINTMILL_URL=http://127.0.0.1:8000 POINTMILL_TOKEN=... pointmill submit job.toml --wait
 #
 # LiDAR is read from ./data (mounted read-only at /data); mosaics are written to ./out

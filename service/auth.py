@@ -17,7 +17,9 @@ from __future__ import annotations
 import hashlib
 import hmac
 import json
+import logging
 import secrets
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable, Literal
@@ -25,6 +27,8 @@ from typing import Iterable, Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from .errors import AuthError, ScopeError
+
+log = logging.getLogger(__name__)
 
 Scope = Literal["read", "submit", "admin"]
 SCOPES: tuple[str, ...] = ("read", "submit", "admin")
@@ -45,7 +49,7 @@ class TokenEntry(BaseModel):
         parts = v.split("$")
         if not ((parts[0] == "sha256" and len(parts) == 3) or (parts[0] == "pbkdf2_sha256" and len(parts) == 4)):
             raise ValueError("a token hash is 'sha256$SALT$HEX' or 'pbkdf2_sha256$ITER$SALT$HEX' "
-                             "(make one with 'pointmill token create')")
+                             "(make one with 'pointmill token NAME')")
         return v
 
 
@@ -84,9 +88,50 @@ def verify_token(token: str, stored: str) -> bool:
 
 
 class Authenticator:
-    def __init__(self, entries: Iterable[TokenEntry]):
-        self.entries = list(entries)
+    """Checks bearer tokens against ``entries`` and, when given, the tokens file ``tokens_file``, which
+    is read again whenever it changes (``pointmill token NAME`` while the service runs needs no
+    restart). A tokens file that cannot be read keeps the tokens last read from it, with an error
+    in the log."""
+
+    def __init__(self, entries: Iterable[TokenEntry], tokens_file: str | Path | None = None):
+        self.static = list(entries)
+        self.tokens_file = Path(tokens_file) if tokens_file else None
+        self._file_entries: list[TokenEntry] = []
+        self._stamp = None
+        self._lock = threading.Lock()
         self._cache: dict[bytes, Principal] = {}  # sha256(token) -> principal, for pbkdf2 entries
+        self._reload()
+
+    @property
+    def entries(self) -> list[TokenEntry]:
+        self._reload()
+        return self.static + self._file_entries
+
+    def _reload(self) -> None:
+        if self.tokens_file is None:
+            return
+        try:
+            st = self.tokens_file.stat()
+            stamp = (st.st_mtime_ns, st.st_size, st.st_ino)
+        except OSError:
+            stamp = None
+        if stamp == self._stamp:
+            return
+        with self._lock:
+            if stamp == self._stamp:
+                return
+            try:
+                entries = load_tokens_file(self.tokens_file) if stamp is not None else []
+            except Exception as exc:  # noqa: BLE001 - a half-edited file must not lock everyone out
+                log.error("tokens file %s cannot be read (%s); keeping the %d tokens read before",
+                          self.tokens_file, exc, len(self._file_entries))
+                self._stamp = stamp
+                return
+            if self._stamp is not None or entries:
+                log.info("tokens file %s: %d tokens", self.tokens_file, len(entries))
+            self._file_entries = entries
+            self._cache.clear()  # a removed token must stop working
+            self._stamp = stamp
 
     def authenticate(self, authorization: str | None) -> Principal:
         """The principal of an ``Authorization: Bearer ...`` header, or :class:`AuthError`."""
@@ -96,12 +141,13 @@ class Authenticator:
         token = token.strip()
         if scheme.lower() != "bearer" or not token:
             raise AuthError("the Authorization header must be 'Bearer <token>'")
+        entries = self.entries  # the tokens file read again if it changed
         digest = hashlib.sha256(token.encode()).digest()
         cached = self._cache.get(digest)
         if cached is not None:
             return cached
         found: TokenEntry | None = None
-        for e in self.entries:  # no early exit: every entry costs the same
+        for e in entries:  # no early exit: every entry costs the same
             if verify_token(token, e.hash) and found is None:
                 found = e
         if found is None:
@@ -119,7 +165,7 @@ class Authenticator:
         return principal
 
 
-# -- the tokens file: a JSON list of TokenEntry, written by 'pointmill token create' ----------
+# -- the tokens file: a JSON list of TokenEntry, written by 'pointmill token NAME' ----------------
 def load_tokens_file(path: str | Path) -> list[TokenEntry]:
     p = Path(path)
     if not p.exists():

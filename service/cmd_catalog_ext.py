@@ -11,20 +11,20 @@ def register(csub):
     a.add_argument("glob", metavar="GLOB", help="absolute or relative path pattern, e.g. '/data/2019/*.laz' "
                                                 "(quote it so the shell does not expand it)")
     a.add_argument("crs", metavar="CRS", nargs="?", help="e.g. EPSG:2154 or EPSG:2991+6360 (omit with --clear)")
-    a.add_argument("--db", required=True, help="catalogue file")
+    a.add_argument("--db", required=True, help="catalogue file (SQLite)")
     a.add_argument("--clear", action="store_true", help="remove the assignment; files fall back to their own tags")
     a.add_argument("--force", action="store_true", help="assign even when the CRS contradicts the coordinates")
     a.set_defaults(func=cmd_assign)
 
     s = csub.add_parser("stac", help="export the catalogue as a STAC collection (one item per file)")
-    s.add_argument("--db", required=True)
+    s.add_argument("--db", required=True, help="catalogue file (SQLite)")
     s.add_argument("--out", required=True, help="folder for collection.json and the items")
-    s.add_argument("--id", default="pointmill-catalog", help="collection id")
-    s.add_argument("--title", default=None)
+    s.add_argument("--id", default="pointmill-catalog", help="collection id (default pointmill-catalog)")
+    s.add_argument("--title", default=None, help="collection title (default: none)")
     s.set_defaults(func=cmd_stac)
 
     v = csub.add_parser("vpc", help="export the catalogue as a PDAL/QGIS virtual point cloud (.vpc)")
-    v.add_argument("--db", required=True)
+    v.add_argument("--db", required=True, help="catalogue file (SQLite)")
     v.add_argument("--out", required=True, help="output .vpc file")
     v.set_defaults(func=cmd_vpc)
 

@@ -5,20 +5,23 @@ import sys
 from pathlib import Path
 
 
+MOSAIC_HELP = "the mosaic (a .zarr folder written by pointmill run)"
+
+
 def register(sub):
     p = sub.add_parser("export", help="export map products from a mosaic")
     esub = p.add_subparsers(dest="export_command", metavar="PRODUCT")
     esub.required = True
 
     q = esub.add_parser("quicklook", help="PNG of the DSM, DTM and CHM (hillshades, colour bars, scale bar)")
-    q.add_argument("mosaic")
+    q.add_argument("mosaic", help=MOSAIC_HELP)
     q.add_argument("--out", help="PNG path (default: beside the mosaic)")
-    q.add_argument("--max-size", type=int, default=1600, help="longest side in pixels")
+    q.add_argument("--max-size", type=int, default=1600, help="longest side in pixels (default 1600)")
     q.add_argument("--title", help="title (default: the area and the acquisition date)")
     q.set_defaults(func=cmd_export, kind="quicklook")
 
     c = esub.add_parser("cog", help="Cloud-Optimized GeoTIFF of any layer, with a STAC item beside it")
-    c.add_argument("mosaic")
+    c.add_argument("mosaic", help=MOSAIC_HELP)
     c.add_argument("--layer", default="dtm", help="dsm, dtm, chm, dtm_filled, building_height, lambda_p, "
                                                   "lambda_f, z0_kanda ... (default dtm)")
     c.add_argument("--level", type=int, default=0, help="overview level (default 0: full resolution)")
@@ -35,7 +38,7 @@ def register(sub):
     for kind, what in (("footprints", "building footprints from the mosaic's building_height"),
                        ("morphology", "the morphology grid: one polygon per cell, every layer, λf per direction")):
         f = esub.add_parser(kind, help=f"{what} (GeoPackage, FlatGeobuf or GeoParquet, from the suffix)")
-        f.add_argument("mosaic")
+        f.add_argument("mosaic", help=MOSAIC_HELP)
         f.add_argument("--out", required=True, help=".gpkg, .fgb or .parquet")
         if kind == "footprints":
             f.add_argument("--min-area", type=float, default=4.0, help="drop regions smaller than this (m², default 4)")
@@ -45,16 +48,17 @@ def register(sub):
         f.set_defaults(func=cmd_export, kind=kind)
 
     u = esub.add_parser("umep", help="UMEP morphometric tables (isotropic + one anisotropic per cell) and their grid")
-    u.add_argument("mosaic")
+    u.add_argument("mosaic", help=MOSAIC_HELP)
     u.add_argument("--out", required=True, help="folder")
     u.add_argument("--method", choices=["kanda", "macdonald"], default="kanda", help="roughness method")
     u.add_argument("--grid", choices=["gpkg", "fgb", "parquet"], default="gpkg", help="format of the grid layer")
     u.set_defaults(func=cmd_export, kind="umep")
 
     s = esub.add_parser("stac", help="STAC collection of the mosaic and its exports, linked to the catalogue's")
-    s.add_argument("mosaic")
+    s.add_argument("mosaic", help=MOSAIC_HELP)
     s.add_argument("--out", required=True, help="folder")
-    s.add_argument("--exports", nargs="*", default=[], help="STAC item files written beside exports")
+    s.add_argument("--exports", nargs="*", default=[], metavar="ITEM.json",
+                   help="STAC item files written beside exports (pointmill export cog ... writes one)")
     s.add_argument("--catalog-stac", help="the catalogue's collection.json (pointmill catalog stac)")
     s.set_defaults(func=cmd_export, kind="stac")
 
@@ -86,9 +90,23 @@ def _default_out(args) -> str:
     return f"{base}.{args.layer}.tif"
 
 
+def check_mosaic(path: str) -> None:
+    """Refuse, naming it, a mosaic argument that is not a pointmill mosaic."""
+    from pointmill.errors import OptionError
+
+    from .modes import output_state
+
+    state = output_state(str(path))
+    if state == "absent":
+        raise OptionError("mosaic", f"no mosaic at {path}; make one with 'pointmill run' (or check the path)")
+    if state == "other":
+        raise OptionError("mosaic", f"{path} is not a pointmill mosaic (a Zarr folder written by 'pointmill run')")
+
+
 def cmd_export(args) -> int:
     from .export import export
 
+    check_mosaic(args.mosaic)
     out = args.out or _default_out(args)
     paths = export(args.mosaic, args.kind, out, **_options(args))
     shown = paths[:2] if args.kind == "umep" else paths  # the isotropic table and the grid layer

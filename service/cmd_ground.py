@@ -54,6 +54,16 @@ def _parse_overrides(items: list[str]) -> dict:
     return out
 
 
+def _check_files(paths) -> None:
+    """Refuse, before any work, names that are not files (one line naming them all)."""
+    from pointmill.errors import UnreadableFileError
+
+    bad = [p for p in paths if not Path(p).is_file()]
+    if bad:
+        raise UnreadableFileError(", ".join(map(str, bad[:5])) + (" ..." if len(bad) > 5 else ""),
+                                  "no such file" + ("s" if len(bad) > 1 else "") + " (give LAS/LAZ/COPC files)")
+
+
 def _resolve(args):
     from pointmill.workers.ground import resolve
     from pointmill.workers.noise import NoiseParams
@@ -66,6 +76,7 @@ def cmd_evaluate_ground(args) -> int:
     from pointmill.workers.ground.evaluate import mean_row
     from pointmill.workers.lasfile import evaluate_file
 
+    _check_files(args.files)
     params, noise = _resolve(args)
     rows = [evaluate_file(f, args.method, params, noise_params=noise) for f in args.files]
     mean = mean_row(rows)
@@ -88,6 +99,7 @@ def cmd_evaluate_ground(args) -> int:
 def cmd_classify(args) -> int:
     from pointmill.workers.lasfile import classify_file
 
+    _check_files(args.inputs)
     params, noise = _resolve(args)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

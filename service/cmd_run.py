@@ -1,90 +1,329 @@
 """``pointmill run``, ``pointmill plan`` and ``pointmill demo``."""
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
+import signal
 import sys
+import threading
 from pathlib import Path
 
 log = logging.getLogger(__name__)
 
+# options a resumed job must share with the mosaic it finishes (service/job.py names them when they differ)
+PROCESSING_FIELDS = ("products", "ground", "noise", "dsm", "dtm", "morphology", "zarr_format", "helmert", "grid_dir")
+# options of the one-command form (pointmill run --input ... --out ...), by their argparse names
+INPUT_ONLY = ("input", "out", "crs", "assume_crs", "cell", "tile", "products", "area")
+MODES = ("full", "resume", "incremental", "replace")
+
+
+def _err(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
 
 def register(sub):
-    r = sub.add_parser("run", help="run a job: from a job file (TOML), or straight from input files",
-                       description="pointmill run JOB.toml, or pointmill run --input PATH... --out OUT.zarr")
-    r.add_argument("job", nargs="?", help="job file (TOML)")
-    r.add_argument("--input", nargs="+", metavar="PATH", help="LAS/LAZ/COPC files or folders (no job file)")
-    r.add_argument("--out", help="output mosaic (.zarr) for --input")
-    r.add_argument("--crs", help="mosaic CRS (default: the inputs' CRS)")
-    r.add_argument("--assume-crs", help="CRS of input files that carry none")
-    r.add_argument("--cell", type=float, default=1.0, help="cell size in metres (default 1.0)")
-    r.add_argument("--tile", type=float, default=500.0, help="tile size in metres (default 500)")
-    r.add_argument("--products", default=None, help="comma-separated products (default dsm,dtm,chm)")
-    r.add_argument("--scheduler", help="join this Dask scheduler (tcp://HOST:PORT) instead of a LocalCluster")
-    r.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: one per core)")
-    r.add_argument("--report", help="write the job report (JSON) to this file")
-    r.add_argument("--quiet", action="store_true", help="no progress lines")
+    r = sub.add_parser(
+        "run", help="run a job: from a job file (TOML), or straight from input files",
+        description="pointmill run JOB.toml, or pointmill run --input PATH... --out OUT.zarr. An existing "
+                    "output of the same job is resumed: tiles already done from the same inputs are kept.",
+        epilog="Ctrl-C stops the job cleanly; the same command resumes it.")
+    r.add_argument("job", nargs="?", metavar="JOB.toml", help="job file (TOML); or give --input and --out instead")
+    g = r.add_argument_group("without a job file (these apply only with --input)")
+    g.add_argument("--input", nargs="+", metavar="PATH",
+                   help="LAS/LAZ/COPC files, folders (searched recursively), globs or .vpc files")
+    g.add_argument("--out", metavar="OUT.zarr",
+                   help="the mosaic to write; its catalogue is kept beside it as OUT.catalog.sqlite")
+    g.add_argument("--crs", help="mosaic CRS, projected, in metres (default: the CRS of the input files "
+                                 "holding most points; always printed)")
+    g.add_argument("--assume-crs", metavar="CRS",
+                   help="CRS of the input files that carry none (or one that contradicts their coordinates)")
+    g.add_argument("--cell", type=float, help="cell size in metres (default 1)")
+    g.add_argument("--tile", type=float, help="tile size in metres, a whole multiple of --cell (default 500)")
+    g.add_argument("--products", metavar="LIST", help="comma-separated: dsm,dtm,chm,morphology (default dsm,dtm,chm)")
+    g.add_argument("--area", type=float, nargs=4, metavar=("XMIN", "YMIN", "XMAX", "YMAX"),
+                   help="the area to process, in the mosaic CRS (default: the extent of the input files)")
+    m = r.add_argument_group("an existing output")
+    m.add_argument("--restart", action="store_true",
+                   help="recompute everything: delete the existing mosaic and write it anew (mode replace)")
+    m.add_argument("--mode", choices=MODES, help="what to do with an existing output (default: the job file's "
+                                                 "mode, else resume: keep the tiles done from the same inputs)")
+    x = r.add_argument_group("where and how it runs")
+    x.add_argument("--scheduler", metavar="URL", help="join this Dask scheduler (tcp://HOST:PORT) instead of "
+                                                      "starting a LocalCluster")
+    x.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: one per core)")
+    x.add_argument("--report", metavar="FILE", help="also write the job report (JSON) to this file")
+    x.add_argument("--quiet", action="store_true", help="no progress lines")
     r.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("plan", help="list the chunks a job would compute (optionally only those changed since a scan)")
-    p.add_argument("job", help="job file (TOML)")
+    p = sub.add_parser("plan", help="show the grid and list the chunks a job would compute "
+                                    "(optionally only those changed since a scan)")
+    p.add_argument("job", metavar="JOB.toml", help="job file (TOML)")
     p.add_argument("--changed-since", type=int, metavar="SCAN_ID", help="only chunks affected by later scans")
     p.add_argument("--json", action="store_true", help="one JSON object per chunk")
     p.set_defaults(func=cmd_plan)
 
     d = sub.add_parser("demo", help="generate a synthetic city, process it on a LocalCluster, report accuracy")
-    d.add_argument("--out", help="working folder (default: a new temporary folder)")
-    d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--workers", type=int, default=None)
+    d.add_argument("--out", metavar="DIR", help="working folder, kept (default: a new temporary folder); also "
+                                                "gets city.toml, the demo's job as a job file")
+    d.add_argument("--seed", type=int, default=0, help="seed of the synthetic city (default 0): the same seed "
+                                                       "gives the same city")
+    d.add_argument("--workers", type=int, default=None, help="LocalCluster worker processes (default: one per core)")
     d.set_defaults(func=cmd_demo)
 
 
+# -- the job -------------------------------------------------------------------------------------
 def spec_from_inputs(inputs, out, **options):
-    """:func:`pointmill.service.jobs.spec_from_inputs`, with the scan's progress and quarantines printed."""
-    from .jobs import spec_from_inputs as build
+    """:func:`pointmill.service.jobs.spec_from_inputs`, with the scan's progress, the catalogue it keeps,
+    the quarantined files and the mosaic CRS printed."""
+    from .jobs import InputsScan, spec_from_inputs as build
     from .progress import ProgressDisplay
 
     def quarantined(path, reason):
-        print(f"quarantined {path}: {reason}", file=sys.stderr)
+        _err(f"quarantined {path}: {reason}")
 
-    return build(inputs, out, progress=ProgressDisplay(interval=2.0).counter(), quarantined=quarantined, **options)
+    info = InputsScan("")
+    _quiet_scan_log()
+    spec = build(inputs, out, progress=ProgressDisplay(interval=2.0).counter(), quarantined=quarantined,
+                 info=info, **options)
+    for line in info.lines():
+        _err(line)
+    return spec
+
+
+def _quiet_scan_log() -> None:
+    """The scan's quarantines are printed as such; its log lines would say them twice (-v shows them)."""
+    if logging.getLogger().getEffectiveLevel() >= logging.WARNING:
+        logging.getLogger("pointmill.catalog.scan").setLevel(logging.ERROR)
+
+
+def local_errors(data: dict) -> list[tuple[str, str]]:
+    """What a job file names that can be checked on this machine before anything runs: the catalogue
+    exists, the output is not something else."""
+    from .modes import output_state
+
+    errors = []
+    cat = data.get("catalog")
+    if isinstance(cat, str) and "://" not in cat and not Path(cat).exists():
+        errors.append(("catalog", f"catalogue {cat} does not exist; create it with "
+                                  f"'pointmill catalog scan FOLDER --db {cat}'"))
+    out = data.get("output")
+    if isinstance(out, str) and "\x00" not in out and output_state(out) == "other":
+        errors.append(("output", f"{out} exists and is not a pointmill mosaic; pointmill neither writes into it "
+                                 f"nor deletes it: choose another output"))
+    return errors
+
+
+def load_job_file(path):
+    """(spec, whether the file sets ``mode``) of a job file; every error found in one round (the spec's
+    fields, the catalogue, the output)."""
+    from .spec import JobSpec, SpecError, read_job_file
+
+    data = read_job_file(path)
+    errors: list[tuple[str, str]] = []
+    spec = None
+    try:
+        spec = JobSpec.parse(data, source=str(path))
+    except SpecError as exc:
+        errors += exc.errors
+    named = {f for f, _ in errors}
+    errors += [e for e in local_errors(data) if e[0] not in named]
+    if errors:
+        raise SpecError(errors, str(path))
+    return spec, "mode" in data
 
 
 def load_spec(args):
-    from .spec import JobSpec, SpecError
+    """The job of ``pointmill run``: its job file or its --input options, every error in one round, with
+    the mode the command line asks for (default: resume)."""
+    from .spec import SpecError
 
-    if args.job and args.input:
-        raise SpecError([("<command line>", "give either a job file or --input, not both")])
+    errors = []
+    if args.restart and args.mode not in (None, "replace"):
+        errors.append(("--restart", f"--restart recomputes everything (mode replace); it cannot go with "
+                                    f"--mode {args.mode}"))
     if args.job:
-        return JobSpec.from_toml(args.job)
-    if not args.input or not args.out:
-        raise SpecError([("<command line>", "give a job file, or --input PATH... and --out OUT.zarr")])
-    products = args.products.split(",") if args.products else None
-    return spec_from_inputs(args.input, args.out, crs=args.crs, assume_crs=args.assume_crs, cell=args.cell,
-                            tile=args.tile, products=products)
+        for name in INPUT_ONLY:
+            if getattr(args, name) is not None:
+                flag = "--" + name.replace("_", "-")
+                errors.append((flag, "give either a job file or --input, not both" if name == "input" else
+                               f"applies only with --input; with a job file, set it in {args.job}"
+                               + ("" if name in ("out", "assume_crs") else f" ({name} = ...)")))
+        if errors:
+            raise SpecError(errors, "command line")
+        spec, given = load_job_file(args.job)
+    else:
+        if not args.input or not args.out:
+            errors.append(("<command line>", "give a job file (pointmill run JOB.toml), or --input PATH... and "
+                                             "--out OUT.zarr"))
+        if errors:
+            raise SpecError(errors, "command line")
+        products = [p.strip() for p in args.products.split(",") if p.strip()] if args.products else None
+        spec = spec_from_inputs(args.input, args.out, crs=args.crs, assume_crs=args.assume_crs,
+                                cell=1.0 if args.cell is None else args.cell,
+                                tile=500.0 if args.tile is None else args.tile, products=products, area=args.area)
+        given = False
+    mode = "replace" if args.restart else args.mode or (spec.mode if given else "resume")
+    return spec.model_copy(update={"mode": mode})
 
 
-def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=None):
+# -- running it ----------------------------------------------------------------------------------
+@contextlib.contextmanager
+def _sigint(handler):
+    """``handler`` for SIGINT inside the block (main thread only; elsewhere nothing changes)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+@contextlib.contextmanager
+def _cluster(scheduler, n_workers):
+    """A Dask client (LocalCluster unless ``scheduler``), whose worker processes ignore Ctrl-C: the
+    terminal sends SIGINT to the whole process group, and only this process should act on it."""
+    from .cluster import connect
+
+    with contextlib.ExitStack() as cleanup:
+        with _sigint(signal.SIG_IGN):  # inherited by the worker processes started now
+            client = connect(cleanup, scheduler, n_workers)
+        if scheduler is None and logging.getLogger().getEffectiveLevel() > logging.INFO:
+            try:  # our own workers: a chunk cancelled by Ctrl-C is not worth a warning (-v shows it)
+                client.run(_quiet_worker_logs)
+            except Exception:  # noqa: BLE001
+                pass
+        yield client
+        if _quiet_close.is_set() and logging.getLogger().getEffectiveLevel() > logging.INFO:
+            # after Ctrl-C the cluster goes down with chunks still running: its noise is not news (-v shows it)
+            _silence_dask_logs()
+            if scheduler is None:
+                try:
+                    client.run(_silence_dask_logs)
+                except Exception:  # noqa: BLE001 - a worker already gone
+                    pass
+
+
+_quiet_close = threading.Event()
+
+
+def _quiet_worker_logs() -> None:
+    logging.getLogger("distributed.worker.state_machine").setLevel(logging.ERROR)
+
+
+def _silence_dask_logs() -> None:
+    for name in ("distributed", "tornado", "asyncio"):
+        logging.getLogger(name).setLevel(logging.CRITICAL)
+
+
+def describe_job(prepared) -> list[str]:
+    """What ``pointmill run`` and ``pointmill plan`` say about a prepared job before it runs."""
+    spec, L = prepared.spec, prepared.layout
+    n_tiles = L.ntiles_x * L.ntiles_y
+    x0, y0, x1, y1 = L.bounds
+    lines = [f"job: {prepared.total} chunk{'s' * (prepared.total != 1)} of {spec.tile:g} m tiles "
+             f"(buffer {prepared.context.buffer:g} m), cell {spec.cell:g} m, CRS {spec.crs}, "
+             f"products {','.join(spec.products)} -> {spec.output}",
+             f"grid: {L.ntiles_x} × {L.ntiles_y} tiles, {L.shape[1]:,} × {L.shape[0]:,} cells, "
+             f"x {x0:.0f}–{x1:.0f}, y {y0:.0f}–{y1:.0f}"
+             + (f"; {n_tiles - prepared.total} tile{'s' * (n_tiles - prepared.total != 1)} without data skipped"
+                if n_tiles > prepared.total and spec.mode != "incremental" else "")]
+    return lines
+
+
+def _warm_if_cold(scheduler) -> None:
+    """Compile the kernels here, once, before a LocalCluster's workers would each compile them."""
+    if scheduler is not None:
+        return
+    from .warmup import cache_is_warm, warm
+
+    if cache_is_warm():
+        return
+    import time
+
+    t0 = time.perf_counter()
+    rep = warm(announce=lambda text: _err(f"{text}..."))
+    if rep.compiled:
+        _err(f"kernels compiled in {time.perf_counter() - t0:.0f} s and cached in {rep.cache_dir}")
+
+
+def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=None, from_inputs=False):
+    """Prepare and run ``spec``, printing what it does; Ctrl-C halts it cleanly (the report's state
+    stays ``running``: the same command resumes it)."""
     from .job import prepare_job
-    from .jobs import run
+    from .jobs import INPUT_FLAGS, run
+    from .modes import output_state
     from .progress import ProgressDisplay
+    from .spec import SpecError, with_flags
 
-    prepared = prepare_job(spec)
-    print(f"job: {prepared.total} chunks of {spec.tile:g} m (buffer {prepared.context.buffer:g} m), "
-          f"cell {spec.cell:g} m, CRS {spec.crs}, products {','.join(spec.products)} -> {spec.output}",
-          file=sys.stderr)
+    resuming = spec.mode == "resume" and output_state(spec.output) == "mosaic"
+    try:
+        prepared = prepare_job(spec)
+    except SpecError as exc:
+        if from_inputs:
+            exc = with_flags(exc, INPUT_FLAGS)
+        if resuming and {f for f, _ in exc.errors} & {"tile", "cell", "crs", "catalog", "area", "buffer",
+                                                      "--tile", "--cell", "--crs", "--input", "--area"} | \
+                set(PROCESSING_FIELDS):
+            exc.hint = (f"{spec.output} holds another job, so it cannot be resumed: --restart replaces it with "
+                        f"this one (or write to another {'--out' if from_inputs else 'output'})")
+        raise exc from None
+    for line in describe_job(prepared):
+        _err(line)
     for w in prepared.report_extras.get("warnings", []):
-        print(f"warning: {w}", file=sys.stderr)
-    return run(spec, prepared=prepared, scheduler=scheduler, n_workers=n_workers,
-               progress=None if quiet else ProgressDisplay(interval=2.0), report_path=report_path)
+        _err(f"warning: {w}")
+    if resuming:
+        _err(f"resuming {spec.output}: the tiles it holds as done from the same inputs are kept "
+             f"(--restart recomputes everything)")
+    _warm_if_cold(scheduler)
+    stop = threading.Event()
+
+    def interrupted(signum, frame):
+        if stop.is_set():  # a second Ctrl-C: stop waiting
+            raise KeyboardInterrupt
+        stop.set()
+        _quiet_close.set()
+
+    display = None if quiet else ProgressDisplay(interval=2.0)
+    _quiet_close.clear()
+    with _cluster(scheduler, n_workers) as client, _sigint(interrupted):
+        report = run(spec, prepared=prepared, client=client, progress=display, report_path=report_path,
+                     stop=stop)
+        if display is not None:
+            display.close()
+        if spec.area is None:  # every point of the files lies in the mosaic
+            report.extras.setdefault("points_in_files", sum(int(r.point_count or 0) for r in prepared.plan.records))
+        if stop.is_set() and report.state.value == "running":
+            _err(f"pointmill: interrupted: {report.complete} of {report.total} chunks done and kept in "
+                 f"{spec.output}; run the same command again to resume")
+    return report
 
 
 def print_report(report, out=None):
     out = out or sys.stdout  # looked up now: the stream at import time may be gone (pytest's capture)
-    print(f"state: {report.state.value}; {report.complete}/{report.total} chunks "
-          f"({report.done} computed, {report.empty} empty, {report.skipped} already done, {report.failed} failed); "
-          f"{report.points:,} points in {report.elapsed:.1f} s ({report.points_per_s / 1e6:.2f} M points/s)",
-          file=out)
+    if report.total and report.skipped == report.total:
+        print(f"state: {report.state.value}; all {report.total} chunks were already done from the same inputs: "
+              f"nothing to compute (--restart recomputes everything)", file=out)
+        return
+    parts = [f"{report.done} computed"]
+    if report.empty:
+        parts.append(f"{report.empty} without data")
+    if report.skipped:
+        parts.append(f"{report.skipped} already done (skipped)")
+    parts.append(f"{report.failed} failed")
+    rate = ""
+    if report.points and report.elapsed > 0:
+        rate = f" ({report.points / report.elapsed / 1e6:.2f} M points/s)"
+    print(f"state: {report.state.value}; {report.complete}/{report.total} chunks: {', '.join(parts)}; "
+          f"{report.points:,} points in {report.elapsed:.1f} s{rate}", file=out)
+    in_files = report.extras.get("points_in_files")
+    if in_files and report.done and not report.skipped and not report.failed and in_files != report.points:
+        n = in_files - report.points
+        print(f"  the input files hold {in_files:,} points; {n:,} {'is' if n == 1 else 'are'} not in the mosaic: "
+              f"withheld or classed 7/18 by their file, or lying exactly on its east or north edge (a tile "
+              f"holds [x0, x1) × [y0, y1))", file=out)
     for f in report.failures[:20]:
         print(f"  failed {f.get('key')}: {f.get('error')}", file=out)
     for f in report.skipped_files[:20]:
@@ -94,7 +333,9 @@ def print_report(report, out=None):
 def cmd_run(args) -> int:
     spec = load_spec(args)
     report = execute(spec, scheduler=args.scheduler, n_workers=args.workers, quiet=args.quiet,
-                     report_path=args.report)
+                     report_path=args.report, from_inputs=not args.job)
+    if report.state.value == "running":  # halted by Ctrl-C; the line saying so is printed
+        return 130
     print_report(report)
     print(f"mosaic: {spec.output}")
     return 0 if report.state.value == "succeeded" else 1
@@ -102,12 +343,15 @@ def cmd_run(args) -> int:
 
 def cmd_plan(args) -> int:
     from .job import prepare_job
-    from .spec import JobSpec
 
-    spec = JobSpec.from_toml(args.job)
+    spec, given = load_job_file(args.job)
     if args.changed_since is not None:
         spec = spec.model_copy(update={"mode": "incremental", "changed_since": args.changed_since})
+    elif not given:
+        spec = spec.model_copy(update={"mode": "resume"})  # as pointmill run would
     prepared = prepare_job(spec, create_output=False)
+    for line in describe_job(prepared):
+        print(line, file=sys.stderr)
     n = 0
     for t in prepared.tasks():
         n += 1

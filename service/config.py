@@ -78,7 +78,8 @@ class Settings(BaseSettings):
     poll_interval: float = Field(1.0, gt=0, description="how often idle job runners look for queued jobs (s)")
     max_request_bytes: int = Field(1_000_000, ge=1024, description="largest accepted request body")
     auth: bool = Field(True, description="require bearer tokens (turn off only on a trusted loopback)")
-    tokens_file: str | None = Field(None, description="JSON file of hashed tokens ('pointmill token create')")
+    tokens_file: str | None = Field(None, description=(
+        "JSON file of hashed tokens ('pointmill token NAME'), read again whenever it changes"))
     tokens: list[TokenEntry] = Field(default_factory=list, description="hashed tokens (config file)")
     schedules: list[ScheduleSpec] = Field(default_factory=list, description="cron schedules (config file)")
     misfire_grace: float = Field(60.0, ge=0, description="a run this late (s) is on time; later it was missed")

@@ -30,6 +30,25 @@ def dtm_errors(scene, mosaic: str) -> dict:
     }
 
 
+def write_job_file(spec, path: Path) -> Path:
+    """The demo's job as a job file beside it (paths relative to it): ``pointmill run`` and ``pointmill
+    submit`` take it as it is."""
+    import json
+
+    base = path.parent.resolve()
+
+    def rel(p: str) -> str:
+        q = Path(p).resolve()
+        return str(q.relative_to(base)) if q.is_relative_to(base) else str(q)
+
+    lines = ["# the pointmill demo's job (pointmill demo writes it); paths are relative to this file",
+             f"catalog = {json.dumps(rel(spec.catalog))}", f"output = {json.dumps(rel(spec.output))}",
+             f"crs = {json.dumps(spec.crs)}", f"tile = {spec.tile:g}", f"cell = {spec.cell:g}",
+             f"products = {json.dumps(list(spec.products))}"]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def run_demo(out: str | None = None, seed: int = 0, n_workers: int | None = None) -> int:
     from pointmill.testing.synthetic import demo_city
 
@@ -58,10 +77,14 @@ def run_demo(out: str | None = None, seed: int = 0, n_workers: int | None = None
           f"{len(scene.buildings)} buildings, {len(scene.trees)} trees ({time.perf_counter() - t0:.1f} s) "
           f"in {work / 'tiles'}")
     spec = spec_from_inputs([str(work / "tiles")], str(work / "city.zarr"), cell=1.0, tile=400.0)
+    job_file = write_job_file(spec, work / "city.toml")
     spec = spec.model_copy(update={"mode": "replace"})  # a rerun in the same --out makes the city anew
     t1 = time.perf_counter()
     report = execute(spec, n_workers=n_workers)
     wall = time.perf_counter() - t1
+    if report.state.value == "running":  # Ctrl-C: the line saying so is printed
+        print(f"resume it with: pointmill run {job_file}")
+        return 130
     print_report(report)
     png = quicklook(spec.output, work / "city_quicklook.png", title=f"pointmill demo city (seed {seed})")
     errs = dtm_errors(scene, spec.output)
@@ -71,5 +94,6 @@ def run_demo(out: str | None = None, seed: int = 0, n_workers: int | None = None
           f"catalogue scan and cluster start included)")
     print(f"DTM error vs true terrain: RMSE {errs['rmse_open']:.3f} m over open ground, "
           f"{errs['rmse_all']:.3f} m over all {errs['cells']:,} cells (95th pct |err| {errs['p95_abs_all']:.3f} m)")
+    print(f"job file:  {job_file} (pointmill run {job_file} resumes or, with --restart, recomputes it)")
     print("open it:   python -c \"import xarray as xr; print(xr.open_zarr('%s'))\"" % spec.output)
     return 0 if report.state.value == "succeeded" else 1

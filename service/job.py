@@ -176,6 +176,10 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     except CatalogError as exc:
         raise SpecError([("catalog", str(exc))]) from None
     try:
+        if spec.area is None and spec.mode != "incremental":
+            from .preflight import check_data_extent
+
+            check_data_extent(catalog, spec, grid)  # files far apart, a mostly empty area: refused, groups listed
         try:
             bbox, geom = _area_bbox_and_tiles(spec, catalog, grid)
         except CatalogError:
@@ -236,6 +240,9 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
                                 helmert=spec.helmert_for(src))
             transforms[src] = tp
             warnings.extend(tp.warnings)
+        from .preflight import check_transforms
+
+        check_transforms(transforms, plan.records, spec.crs)  # no ballpark horizontal operation
         quarantined = [(r.path, r.reason) for r in catalog.files("quarantined")]
         acquisition = _acquisition(catalog.acquisition([r.id for r in plan.records]), len(plan.records))
     finally:
@@ -282,9 +289,7 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
                    "bounds": list(layout.bounds)},
         "buffer": buffer,
         "mode": spec.mode,
-        "transforms": {src[:80]: {"description": tp.description, "accuracy_m": tp.accuracy, "noop": tp.noop,
-                                  "vertical": tp.vertical, "pipeline": tp.pipeline}
-                       for src, tp in transforms.items()},
+        "transforms": _transforms_by_name(transforms),
         "warnings": warnings,
         "quarantined_files": quarantined,
         "max_points_per_chunk": {"estimate": round(points), "chunk": where},
@@ -294,6 +299,25 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     for w in warnings:
         log.warning(w)
     return PreparedJob(spec, ctx, layout, plan, extras, record=record)
+
+
+def _transforms_by_name(transforms: dict) -> dict:
+    """The report's transformations, keyed by the source CRS's name (``EPSG:2154``, or its WKT name)."""
+    from pyproj import CRS
+
+    from pointmill.catalog.crs import crs_label
+
+    out = {}
+    for src, tp in transforms.items():
+        try:
+            name = crs_label(CRS.from_user_input(src))
+        except Exception:  # noqa: BLE001 - a CRS PROJ reads but cannot name
+            name = src[:80]
+        if name in out:  # two WKTs with one name: keep both
+            name = f"{name} ({len(out)})"
+        out[name] = {"description": tp.description, "accuracy_m": tp.accuracy, "noop": tp.noop,
+                     "vertical": tp.vertical, "pipeline": tp.pipeline, "warnings": list(tp.warnings)}
+    return out
 
 
 def _now() -> str:

@@ -17,17 +17,39 @@ def worker_address() -> str | None:
         return None
 
 
-def execute_chunk(chunk_fn: Callable, task, context) -> dict:
+def event_sink(topic: str | None, key: str):
+    """A sink for :func:`pointmill.workers.events.stage` that sends each event of chunk ``key`` to
+    the driver as a Dask worker event on ``topic`` (None off a worker, or without a topic)."""
+    if not topic:
+        return None
+    try:
+        from distributed import get_worker
+
+        worker = get_worker()
+    except Exception:  # noqa: BLE001 - not on a worker
+        return None
+
+    def sink(name: str, info: dict) -> None:
+        worker.log_event(topic, {"key": key, "stage": name, **info})
+
+    return sink
+
+
+def execute_chunk(chunk_fn: Callable, task, context, events: str | None = None) -> dict:
     """Run one chunk on a worker and report the outcome as plain data.
 
     Exceptions are caught here, on the worker, and turned into strings: exception types
     with custom constructors do not always survive pickling back to the client, and the
-    retry decision needs the exception object itself.
+    retry decision needs the exception object itself. ``events``: the Dask event topic the
+    chunk's stage events go to (see :mod:`pointmill.workers.events`).
     """
+    from pointmill.workers.events import reporting
+
     t0 = time.perf_counter()
     worker = worker_address()
     try:
-        result = chunk_fn(task, context)
+        with reporting(event_sink(events, getattr(task, "key", ""))):
+            result = chunk_fn(task, context)
     except Exception as exc:  # noqa: BLE001 - every failure becomes a ledger entry
         return {
             "ok": False, "worker": worker, "seconds": time.perf_counter() - t0,

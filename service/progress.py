@@ -4,7 +4,14 @@ from __future__ import annotations
 
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
+
+
+# chunk stages in the order a chunk goes through them (workers.pipeline reports each as it starts)
+STAGES = ("read", "noise", "ground", "dsm", "dtm", "morphology", "write")
+# share of a chunk's time spent before each stage starts, until measured chunks say otherwise
+DEFAULT_STAGE_START = {"read": 0.0, "noise": 0.15, "ground": 0.45, "dsm": 0.6, "dtm": 0.65, "morphology": 0.85,
+                       "write": 0.95}
 
 
 @dataclass
@@ -23,6 +30,9 @@ class Progress:
     points_per_s: float
     chunks_per_s: float
     eta_s: float | None
+    stages: dict[str, int] = field(default_factory=dict)  # running chunks by the stage they are in
+    points_read: int = 0  # read so far by this run's chunks, buffers included (done and running)
+    fraction: float | None = None  # of the job's work done, running chunks counted by their stage
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -33,14 +43,44 @@ class Progress:
 
         return JobState(self.state).terminal
 
+    @property
+    def done_fraction(self) -> float | None:
+        """Fraction of the job done: running chunks' stages counted when known, else whole chunks."""
+        if self.fraction is not None:
+            return self.fraction
+        if not self.total:
+            return None
+        return (self.done + self.failed) / self.total
+
     def line(self) -> str:
         total = "?" if self.total is None else str(self.total)
-        pct = f" {100.0 * (self.done + self.failed) / self.total:5.1f}%" if self.total else ""
+        f = self.done_fraction
+        pct = f" {100.0 * f:5.1f}%" if f is not None else ""
         eta = "--:--" if self.eta_s is None else hms(self.eta_s)
         fail = f", {self.failed} failed" if self.failed else ""
         retry = f", {self.retrying} retrying" if self.retrying else ""
-        return (f"chunks {self.done}/{total}{pct}{fail}{retry} | {self.points_per_s / 1e6:6.2f} Mpts/s"
-                f" | elapsed {hms(self.elapsed)} | left {eta}")
+        running = ""
+        if self.stages:
+            running = " | running: " + ", ".join((f"{n}× " if n > 1 else "") + s for s, n in sorted(
+                self.stages.items(), key=lambda kv: STAGES.index(kv[0]) if kv[0] in STAGES else 99))
+        read = f" | {self.points_read / 1e6:.1f} M points read" if self.points_read else ""
+        rate = f" | {self.points_per_s / 1e6:6.2f} Mpts/s" if self.points else ""
+        return (f"chunks {self.done}/{total}{pct}{fail}{retry}{running}{read}{rate} | "
+                f"elapsed {hms(self.elapsed)} | left {eta}")
+
+
+def stage_fractions(timings: dict[str, float] | None) -> dict[str, float]:
+    """Share of a chunk's time before each stage starts: from ``timings`` (seconds per stage summed
+    over finished chunks) when they hold any, else :data:`DEFAULT_STAGE_START`."""
+    t = {k: float(v) for k, v in (timings or {}).items() if k in STAGES and isinstance(v, (int, float)) and v > 0}
+    total = sum(t.values())
+    if total <= 0:
+        return dict(DEFAULT_STAGE_START)
+    out, acc = {}, 0.0
+    for s in STAGES:
+        out[s] = acc / total
+        acc += t.get(s, 0.0)
+    return out
 
 
 def hms(s: float) -> str:
@@ -54,17 +94,23 @@ def hms(s: float) -> str:
 class ProgressDisplay:
     """One progress line on ``stream`` (default: the current ``sys.stderr``).
 
-    On a terminal the line is rewritten in place; elsewhere (logs, CI) a line is printed at most
-    every ``interval`` seconds, never twice the same, and the final one always. Call it with a
-    job's :class:`Progress`, give :meth:`counter` to a scan, or :meth:`show` any text.
+    On a terminal the line is rewritten in place. Elsewhere (logs, CI) a line is printed at most
+    every ``interval`` seconds and, for work with a known fraction done, only when it has crossed
+    another ``step`` (5 % by default: about 20 lines per job); never twice the same, at least
+    every ``heartbeat`` seconds while something changes, and the final line always. Call it with a job's :class:`Progress`,
+    give :meth:`counter` to a scan, or :meth:`show` any text.
     """
 
-    def __init__(self, stream=None, interval: float = 5.0, width: int = 100):
+    def __init__(self, stream=None, interval: float = 5.0, width: int = 100, step: float = 0.05,
+                 heartbeat: float = 300.0):
         self._stream = stream
         self.interval = interval
         self.width = width
+        self.step = step
+        self.heartbeat = heartbeat
         self._last_t = -1e18
         self._last = None
+        self._last_step = -1
         self._open = False  # a line rewritten in place that still needs its newline
 
     @property
@@ -76,13 +122,13 @@ class ProgressDisplay:
         s = self.stream
         return hasattr(s, "isatty") and s.isatty()
 
-    def show(self, text: str, final: bool = False) -> None:
+    def show(self, text: str, final: bool = False, fraction: float | None = None) -> None:
         out = self.stream
         now = time.monotonic()
         if self.tty:
             out.write("\r" + text.ljust(self.width) + ("\n" if final else ""))
             self._open = not final
-        elif (final or now - self._last_t >= self.interval) and text != self._last:
+        elif text != self._last and self._due(now, final, fraction):
             self._last_t = now
             self._last = text
             out.write(text + "\n")
@@ -90,8 +136,17 @@ class ProgressDisplay:
             return
         out.flush()
 
+    def _due(self, now: float, final: bool, fraction: float | None) -> bool:
+        k = int(max(0.0, min(1.0, fraction)) / self.step + 1e-9) if fraction is not None and self.step > 0 else None
+        if not (final or now - self._last_t >= self.heartbeat):
+            if now - self._last_t < self.interval or (k is not None and k <= self._last_step):
+                return False
+        if k is not None:
+            self._last_step = max(self._last_step, k)
+        return True
+
     def __call__(self, p: Progress) -> None:
-        self.show(p.line(), final=p.final)
+        self.show(p.line(), final=p.final, fraction=p.done_fraction)
 
     def counter(self, verb: str = "scanned", noun: str = "files"):
         """A ``progress(done, total)`` callback: ``scanned 120/400 files (35 files/s)``."""
@@ -99,7 +154,8 @@ class ProgressDisplay:
 
         def update(done: int, total: int) -> None:
             rate = done / max(time.monotonic() - t0, 1e-9)
-            self.show(f"{verb} {done}/{total} {noun} ({rate:.0f} {noun}/s)", final=done >= total)
+            self.show(f"{verb} {done}/{total} {noun} ({rate:.0f} {noun}/s)", final=done >= total,
+                      fraction=done / total if total else None)
 
         return update
 

@@ -72,6 +72,11 @@ class _Driver:
         self.t0 = clock()
         self.points_now = 0
         self.chunks_now = 0
+        # stage events from the workers (workers/events.py): chunk key -> stage, points read
+        self.events_topic: str | None = f"pointmill-progress-{self.token}"
+        self.live_stage: dict[str, str] = {}
+        self.live_read: dict[str, int] = {}
+        self.points_read_done = 0
 
     # -- main loop ------------------------------------------------------------------------
     def run(self):
@@ -83,6 +88,38 @@ class _Driver:
         self.ctx = self.client.submit(_identity, self.prepared.context, key=f"pointmill-context-{self.token}",
                                       pure=False)
         self.ac = as_completed([], with_results=True, raise_errors=False)
+        self._subscribe()
+        try:
+            self._loop()
+        finally:
+            self._unsubscribe()
+
+    def _subscribe(self):
+        try:
+            self.client.subscribe_topic(self.events_topic, self.on_event)
+        except Exception:  # noqa: BLE001 - progress by whole chunks only
+            self.events_topic = None
+
+    def _unsubscribe(self):
+        if self.events_topic is not None:
+            try:
+                self.client.unsubscribe_topic(self.events_topic)
+            except Exception:  # noqa: BLE001
+                pass
+
+    def on_event(self, event):
+        """A stage event of a chunk in flight (called on the client's event loop thread)."""
+        msg = event[1] if isinstance(event, (tuple, list)) and len(event) == 2 else event
+        if not isinstance(msg, dict):
+            return
+        key = msg.get("key")
+        if key not in self.futures:
+            return  # finished, cancelled or from an earlier attempt
+        self.live_stage[key] = str(msg.get("stage"))
+        if isinstance(msg.get("points"), int):
+            self.live_read[key] = msg["points"]
+
+    def _loop(self):
         last_progress = -1e9
         last_resize = self.clock()
         self.apply(self.m.handle(Start(self.clock())))
@@ -201,14 +238,21 @@ class _Driver:
     def submit(self, a: Submit):
         task = self.tasks[a.key]
         self.ledger.start(a.key, getattr(task, "fingerprint", None))
+        self.live_stage.pop(a.key, None)
+        self.live_read.pop(a.key, None)
         fut = self.client.submit(execute_chunk, self.chunk_fn, task, self.ctx,
-                                 key=f"pointmill-{self.token}-{a.key}-{a.attempt}", pure=False, retries=0)
+                                 key=f"pointmill-{self.token}-{a.key}-{a.attempt}", pure=False, retries=0,
+                                 events=self.events_topic)
         self.futures[a.key] = fut
         self.by_future[fut.key] = a.key
         self.ac.add(fut)
 
     def mark(self, a: MarkChunk):
         o = self.outcomes.pop(a.key, {})
+        self.live_stage.pop(a.key, None)
+        read = self.live_read.pop(a.key, 0)
+        if a.state in (ChunkState.DONE, ChunkState.EMPTY):
+            self.points_read_done += read
         if a.state in (ChunkState.DONE, ChunkState.EMPTY):
             f = o.get("fields", {})
             self.ledger.finish(a.key, a.state, worker=o.get("worker"), points=f.get("points", 0),
@@ -240,16 +284,27 @@ class _Driver:
 
     # -- reporting -------------------------------------------------------------------------
     def snapshot(self) -> Progress:
+        from .progress import stage_fractions
+
         c = self.m.counts()
         elapsed = max(1e-9, self.clock() - self.t0)
         cps = self.chunks_now / elapsed
-        remaining = None if c.total is None else max(0, c.total - c.finished)
+        live = {k: s for k, s in list(self.live_stage.items()) if k in self.futures}
+        starts = stage_fractions(self.timings)
+        partial = sum(starts.get(s, 0.0) for s in live.values())  # running chunks, by their stage
+        remaining = None if c.total is None else max(0.0, c.total - c.finished - partial)
+        worked = self.chunks_now + partial  # chunks' worth of work done by this run
         eta = None
-        if remaining is not None and (cps > 0 or remaining == 0):
-            eta = remaining / cps if remaining else 0.0
+        if remaining is not None and (worked > 0 or remaining == 0):
+            eta = remaining * elapsed / worked if remaining else 0.0
+        fraction = None
+        if c.total:
+            fraction = min(1.0, (c.finished + partial) / c.total)
+        points_read = self.points_read_done + sum(v for k, v in list(self.live_read.items()) if k in self.futures)
         return Progress(state=self.m.state.value, total=c.total, done=c.complete, failed=c.failed,
                         running=c.running, retrying=c.retrying, skipped=c.skipped, points=c.points,
-                        elapsed=elapsed, points_per_s=c.points / elapsed, chunks_per_s=cps, eta_s=eta)
+                        elapsed=elapsed, points_per_s=c.points / elapsed, chunks_per_s=cps, eta_s=eta,
+                        stages=dict(Counter(live.values())), points_read=points_read, fraction=fraction)
 
     def report(self) -> JobReport:
         c = self.m.counts()

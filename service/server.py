@@ -109,7 +109,7 @@ class Service:
 
         self.settings = settings
         self.store = store if store is not None else open_store(settings.store)
-        self.auth = Authenticator(settings.all_tokens())
+        self.auth = Authenticator(settings.tokens, settings.tokens_file)  # the file is read again when it changes
         self.roots = settings.roots()
         self.limits = settings.limits
         self._client = client

@@ -4,6 +4,7 @@ A bad spec is refused as a whole, before any work starts, with every bad field n
 """
 from __future__ import annotations
 
+import difflib
 import math
 import tomllib
 from pathlib import Path
@@ -103,7 +104,7 @@ class HelmertSpec(_Strict):
         try:
             CRS.from_user_input(v)
         except PyprojCRSError as exc:
-            raise ValueError(f"unknown CRS {v!r}: {exc}") from None
+            raise ValueError(unknown_crs(v, exc)) from None
         return v
 
     def params(self) -> dict:
@@ -276,7 +277,7 @@ class JobSpec(_Strict):
         try:
             crs = CRS.from_user_input(v)
         except PyprojCRSError as exc:
-            raise ValueError(f"unknown CRS {v!r}: {exc}") from None
+            raise ValueError(unknown_crs(v, exc)) from None
         horiz = crs.sub_crs_list[0] if crs.is_compound else crs
         if not horiz.is_projected:
             raise ValueError(f"mosaic CRS {v!r} is not projected; pointmill grids are in metres")
@@ -315,7 +316,9 @@ class JobSpec(_Strict):
     def _products(cls, v):
         bad = [p for p in v if p not in KNOWN_PRODUCTS]
         if bad:
-            raise ValueError(f"unknown product(s) {bad}; known: {list(KNOWN_PRODUCTS)}")
+            hints = [f"did you mean {m!r} for {p!r}?" for p in bad for m in difflib.get_close_matches(str(p), KNOWN_PRODUCTS, 1)]
+            raise ValueError(f"unknown product(s) {bad}; known: {list(KNOWN_PRODUCTS)}"
+                             + (f" ({' '.join(hints)})" if hints else ""))
         if not v:
             raise ValueError("no products requested")
         return list(dict.fromkeys(v))
@@ -329,7 +332,7 @@ class JobSpec(_Strict):
             NoiseParams(**v)
         except ValidationError as exc:
             err = exc.errors()[0]
-            raise ValueError(f"{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
+            raise OptionError(f"noise.{'.'.join(map(str, err['loc']))}", err["msg"]) from None
         return v
 
     @field_validator("morphology")
@@ -341,14 +344,14 @@ class JobSpec(_Strict):
             MorphologyParams(**v)
         except ValidationError as exc:
             err = exc.errors()[0]
-            raise ValueError(f"{'.'.join(map(str, err['loc']))}: {err['msg']}") from None
+            raise OptionError(f"morphology.{'.'.join(map(str, err['loc']))}", err["msg"]) from None
         return v
 
     @model_validator(mode="after")
     def _grid(self):
-        n = self.tile / self.cell
-        if not (math.isfinite(n) and n >= 1 - 1e-9) or abs(n - round(n)) > 1e-9 * max(1.0, n):
-            raise ValueError(f"tile ({self.tile} m) must be a whole multiple of cell ({self.cell} m)")
+        problem = grid_problem(self.tile, self.cell)
+        if problem:
+            raise OptionError("tile", problem)
         if "morphology" in self.products:
             self.morphology_params().check_grid(self.tile, self.cell)  # OptionError names morphology.cell
         return self
@@ -384,18 +387,7 @@ class JobSpec(_Strict):
 
     @classmethod
     def from_toml(cls, path: str | Path) -> "JobSpec":
-        path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text())
-        except FileNotFoundError:
-            raise SpecError([("<file>", f"job file {path} does not exist")], str(path)) from None
-        except tomllib.TOMLDecodeError as exc:
-            raise SpecError([("<toml>", str(exc))], str(path)) from None
-        base = path.parent
-        for key in ("catalog", "output"):
-            if isinstance(data.get(key), str) and not Path(data[key]).is_absolute() and "://" not in data[key]:
-                data[key] = str((base / data[key]).resolve())
-        return cls.parse(data, source=str(path))
+        return cls.parse(read_job_file(path), source=str(path))
 
     @classmethod
     def parse(cls, data: dict, source: str | None = None) -> "JobSpec":
@@ -408,11 +400,31 @@ class JobSpec(_Strict):
         try:
             return cls.model_validate(data)
         except ValidationError as exc:
-            raise SpecError(errors_of(exc), source) from None
+            raise SpecError(all_errors(exc, data), source) from None
         except RecursionError:
             raise SpecError([("<spec>", "nested too deep")], source) from None
         except ArithmeticError as exc:  # a validator's arithmetic on an extreme (tiny) number
             raise SpecError([("<spec>", f"a number is out of range: {exc}")], source) from None
+
+
+def read_job_file(path: str | Path) -> dict:
+    """A job file's table, with ``catalog`` and ``output`` resolved against the file's folder."""
+    path = Path(path)
+    try:
+        data = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise SpecError([("<file>", f"job file {path} does not exist")], str(path)) from None
+    except IsADirectoryError:
+        raise SpecError([("<file>", f"{path} is a folder, not a job file (TOML)")], str(path)) from None
+    except UnicodeDecodeError:
+        raise SpecError([("<file>", f"{path} is not a text file; a job file is TOML")], str(path)) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise SpecError([("<toml>", str(exc))], str(path)) from None
+    base = path.parent
+    for key in ("catalog", "output"):
+        if isinstance(data.get(key), str) and not Path(data[key]).is_absolute() and "://" not in data[key]:
+            data[key] = str((base / data[key]).resolve())
+    return data
 
 
 def errors_of(exc: ValidationError) -> list[tuple[str, str]]:
@@ -427,3 +439,107 @@ def errors_of(exc: ValidationError) -> list[tuple[str, str]]:
             loc, msg = ctx.field, ctx.message
         out.append((loc, msg))
     return out
+
+
+# -- every error in one round, named so that a user can act on it ------------------------------
+def unknown_crs(text, exc=None) -> str:
+    """``unknown CRS 'EPSG:99999' (PROJ: crs not found)``: what PROJ said, without its internals."""
+    why = str(exc or "").strip()
+    if "proj_create:" in why:
+        why = why.rsplit("proj_create:", 1)[1].strip(" )")
+        why = why.split(":")[0].strip() or why
+    why = why.splitlines()[0][:120] if why else ""
+    return f"unknown CRS {str(text)[:120]!r}" + (f" (PROJ: {why})" if why else "") + "; e.g. EPSG:2154"
+
+
+def grid_problem(tile, cell) -> str | None:
+    """Why ``tile`` and ``cell`` (metres) do not make a grid, or None."""
+    n = tile / cell
+    if not (math.isfinite(n) and n >= 1 - 1e-9) or abs(n - round(n)) > 1e-9 * max(1.0, n):
+        return f"tile ({tile:g} m) must be a whole multiple of cell ({cell:g} m)"
+    return None
+
+
+def _number(v) -> float | None:
+    return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0 else None
+
+
+def cross_field_errors(data: dict, known: list[tuple[str, str]]) -> list[tuple[str, str]]:
+    """Checks between fields that pydantic skips once any field is invalid (the model validator runs
+    only on a valid model): reported in the same round as the field errors."""
+    fields = {f.split(".")[0] for f, _ in known}
+    out = []
+    tile = _number(data.get("tile", 500.0))
+    cell = _number(data.get("cell", 1.0))
+    if tile is not None and cell is not None and not fields & {"tile", "cell"}:
+        problem = grid_problem(tile, cell)
+        if problem:
+            out.append(("tile", problem))
+    return out
+
+
+def _field_names(section: str, data: dict) -> list[str]:
+    """The option names valid at ``section`` ('' for the top level of a job spec)."""
+    models = {"": JobSpec, "dsm": DsmSpec, "dtm": DtmSpec, "helmert": HelmertSpec}
+    if section in models:
+        return list(models[section].model_fields)
+    try:
+        if section == "noise":
+            from pointmill.workers.noise import NoiseParams
+
+            return list(NoiseParams.model_fields)
+        if section == "morphology":
+            from pointmill.workers.morphology import MorphologyParams
+
+            return list(MorphologyParams.model_fields)
+        if section == "ground":
+            from pointmill.workers.ground.registry import METHODS, _load_builtin
+
+            _load_builtin()
+            g = data.get("ground") if isinstance(data.get("ground"), dict) else {}
+            m = METHODS.get(g.get("method", "smrf"))
+            return ["method", "preset"] + (list(m.params.model_fields) if m is not None else [])
+    except Exception:  # noqa: BLE001 - no suggestion rather than an error about the suggestion
+        return []
+    return []
+
+
+def did_you_mean(word: str, choices) -> str:
+    """`` (did you mean 'products'?)`` for a near miss, else ''."""
+    m = difflib.get_close_matches(str(word), [str(c) for c in choices], n=1, cutoff=0.6)
+    return f"; did you mean {m[0]!r}?" if m else ""
+
+
+def _explain(field: str, msg: str, data: dict) -> tuple[str, str]:
+    parts = field.split(".")
+    if msg.startswith("Extra inputs are not permitted"):
+        section = parts[0] if len(parts) > 1 else ""
+        if section == "helmert":
+            parts = [parts[0], parts[-1]]
+        names = _field_names(section, data)
+        hint = did_you_mean(parts[-1], names)
+        known = "" if hint or not names else f"; known: {', '.join(names)}"
+        return field, f"unknown option {parts[-1]!r}{hint}{known}"
+    if field == "ground.method" and msg.startswith("unknown ground method"):
+        g = data.get("ground") if isinstance(data.get("ground"), dict) else {}
+        return field, msg + did_you_mean(g.get("method", ""), ["smrf", "pmf", "csf", "ptin", "existing"])
+    return field, msg
+
+
+def all_errors(exc: ValidationError, data: dict) -> list[tuple[str, str]]:
+    """Every error of ``data`` in one round: pydantic's, the cross-field checks it skipped, each
+    explained (an unknown option with the near miss it probably meant)."""
+    errors = errors_of(exc)
+    if isinstance(data, dict):
+        errors += cross_field_errors(data, errors)
+        errors = [_explain(f, m, data) for f, m in errors]
+    return errors
+
+
+def with_flags(err: SpecError, flags: dict[str, str], source: str | None = None) -> SpecError:
+    """``err`` with its fields named as command-line flags (``cell`` -> ``--cell``)."""
+    out = []
+    for f, m in err.errors:
+        head, _, rest = f.partition(".")
+        out.append((flags.get(f, flags.get(head, f) + (f".{rest}" if rest and head in flags else "")), m))
+    return SpecError(out, source if source is not None else err.source)

@@ -56,7 +56,7 @@ def _no_planning(monkeypatch):
 def test_the_context_carries_the_reported_operation(utm33):
     prepared = _prepare(utm33, "report")
     (src, plan), = [(s, p) for s, p in prepared.context.transforms if not p.noop]
-    reported = prepared.report_extras["transforms"][src[:80]]
+    reported = prepared.report_extras["transforms"]["EPSG:25833"]  # keyed by the source CRS's name
     assert reported["pipeline"] == plan.pipeline and reported["description"] == plan.description
     assert "+proj=utm" in plan.pipeline and "+zone=33" in plan.pipeline
 

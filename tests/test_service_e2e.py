@@ -419,12 +419,13 @@ def test_cli_submit_wait_jobs_status_cancel(scene, server, monkeypatch, capsys):
     assert main(["submit", str(jobfile), "--wait"]) == 0
     out = capsys.readouterr()
     jid = out.out.splitlines()[0]
-    assert out.out.splitlines()[-1] == f"{jid}: succeeded"
+    assert out.out.splitlines()[-2:] == [f"{jid}: succeeded; 36/36 chunks", f"mosaic: {root / 'cli.zarr'}"]
     assert f"{jid} [##############################] 36/36" in out.err  # the progress bar
     got = mosaic(root / "cli.zarr")
     np.testing.assert_array_equal(got["dtm"], ref["dtm"])
     assert main(["jobs", "--state", "succeeded"]) == 0
-    assert jid in capsys.readouterr().out
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["ID", "STATE", "CHUNKS", "CREATED", "OUTPUT"] and jid in lines[1]
     assert main(["status", jid]) == 0
     out = capsys.readouterr().out
     assert "succeeded" in out and "chunks: done 36" in out

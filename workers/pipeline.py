@@ -21,6 +21,7 @@ from pointmill.catalog.grid import MosaicLayout
 from pointmill.catalog.plan import ChunkTask
 
 from . import raster
+from .events import stage
 from .chunk import CLASS_GROUND, CLASS_NOISE, PointChunk
 from .reader import read_chunk
 from .writer import DTM_FILLED, MosaicWriter
@@ -90,10 +91,12 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     tic = time.perf_counter()
     cls = chunk.classification.copy()
     if len(chunk) and getattr(ctx.noise_params, "enabled", True):
+        stage("noise")
         noise = classify_noise(chunk.x, chunk.y, chunk.z, ctx.noise_params)
         cls[noise] = CLASS_NOISE
     t["noise"] = time.perf_counter() - tic
 
+    stage("ground")
     tic = time.perf_counter()
     valid = cls != CLASS_NOISE
     ground = np.zeros(len(chunk), bool)
@@ -111,10 +114,12 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     want_dsm = bool({"dsm", "chm", "morphology"} & set(ctx.products))
     want_dtm = bool({"dtm", "chm", "morphology"} & set(ctx.products))
     if want_dsm:
+        stage("dsm")
         layers["dsm"] = raster.dsm(win, chunk.x[valid], chunk.y[valid], chunk.z[valid], ctx.dsm_fill_holes)
     t["dsm"] = time.perf_counter() - tic
     tic = time.perf_counter()
     if want_dtm:
+        stage("dtm")
         # only the tile (plus a few cells for the nearest fill) is interpolated, unless the
         # morphology stage needs heights above ground across the buffer
         margin = 3 * win.cell
@@ -130,6 +135,7 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     out = PointChunk(chunk.x, chunk.y, chunk.z, cls, chunk.return_number, chunk.number_of_returns,
                      chunk.origin, chunk.bounds, chunk.tile_bounds, chunk.crs_wkt, chunk.extra)
     if "morphology" in ctx.products:
+        stage("morphology")
         tic = time.perf_counter()
         from .morphology_stage import morphology_layers
 
@@ -182,22 +188,28 @@ def _writer(ctx: JobContext) -> MosaicWriter:
 def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
     """Read, process and write one chunk. Raises on failure (the runner retries)."""
     t0 = time.perf_counter()
+    stage("read")
     chunk, stats = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms)
     t_read = time.perf_counter() - t0
     n_tile = int(chunk.in_tile().sum()) if len(chunk) else 0
+    stage("read", points=int(stats["points_read"]), done=True)
     if len(chunk):
         prod = process_points(chunk, ctx)
         layers, timings = prod.layers, prod.timings
     else:
         layers, timings = _empty_layers(ctx), {}
+    stage("write")
     tic = time.perf_counter()
     tiles = crop_tile(ctx, layers)
     _writer(ctx).write_tile(task.ti, task.tj, tiles)
     timings["write"] = time.perf_counter() - tic
     timings["read"] = t_read
+    # empty: the tile holds no cell with data (a tile without points of its own may still hold
+    # terrain filled from the buffer's ground points)
+    has_data = n_tile > 0 or any(np.isfinite(tiles[k]).any() for k in ("dsm", "dtm", "chm") if k in tiles)
     return ChunkResult(
         key=task.key, points=n_tile, seconds=time.perf_counter() - t0,
-        status="done" if n_tile else "empty", timings=timings, points_read=stats["points_read"],
+        status="done" if has_data else "empty", timings=timings, points_read=stats["points_read"],
         worker=f"{socket.gethostname()}:{os.getpid()}", transforms=stats["transforms"],
     )
 
