@@ -188,13 +188,17 @@ class ProgressBar:
     def render(self, st: JobStatus) -> str:
         p = st.progress
         total, done, failed = p.get("total"), p.get("done", 0), p.get("failed", 0)
-        frac = (done + failed) / total if total else 0.0
-        n = int(round(frac * self.width))
+        frac = p.get("fraction")  # running chunks counted by their stage (service.progress)
+        if not isinstance(frac, (int, float)):
+            frac = (done + failed) / total if total else 0.0
+        n = int(round(max(0.0, min(1.0, frac)) * self.width))
         bar = "#" * n + "-" * (self.width - n)
         eta = p.get("eta_s")
         eta_s = "--:--" if eta is None else f"{int(eta) // 60:02d}:{int(eta) % 60:02d}"
         fail = f" {failed} failed" if failed else ""
-        return (f"{st.id} [{bar}] {done}/{total if total is not None else '?'}{fail} "
+        stages = p.get("stages") or {}
+        running = (" (" + ", ".join(f"{k} {v}" if v > 1 else k for k, v in stages.items()) + ")") if stages else ""
+        return (f"{st.id} [{bar}] {done}/{total if total is not None else '?'}{fail}{running} "
                 f"{(p.get('points_per_s') or 0) / 1e6:.2f} Mpts/s left {eta_s} {st.state}")
 
     def update(self, st: JobStatus):

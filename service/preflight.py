@@ -73,7 +73,7 @@ def footprint_groups(records, boxes: np.ndarray, gap: float = GROUP_GAP) -> list
     b = boxes[idx]
     geoms = shapely.box(b[:, 0], b[:, 1], b[:, 2], b[:, 3])
     tree = shapely.STRtree(geoms)
-    left, right = tree.query(shapely.buffer(geoms, gap / 2, cap_style="square", join_style="mitre"),
+    left, right = tree.query(shapely.buffer(geoms, gap, cap_style="square", join_style="mitre"),
                              predicate="intersects")
     n = len(idx)
     graph = coo_matrix((np.ones(len(left), np.int8), (left, right)), shape=(n, n))
