@@ -5,6 +5,7 @@ A bad spec is refused as a whole, before any work starts, with every bad field n
 from __future__ import annotations
 
 import difflib
+import functools
 import math
 import tomllib
 from pathlib import Path
@@ -271,19 +272,9 @@ class JobSpec(_Strict):
     @field_validator("crs")
     @classmethod
     def _crs(cls, v):
-        from pyproj import CRS
-        from pyproj.exceptions import CRSError as PyprojCRSError
-
-        try:
-            crs = CRS.from_user_input(v)
-        except PyprojCRSError as exc:
-            raise ValueError(unknown_crs(v, exc)) from None
-        horiz = crs.sub_crs_list[0] if crs.is_compound else crs
-        if not horiz.is_projected:
-            raise ValueError(f"mosaic CRS {v!r} is not projected; pointmill grids are in metres")
-        unit = horiz.axis_info[0].unit_name
-        if unit not in ("metre", "meter"):
-            raise ValueError(f"mosaic CRS {v!r} has units {unit!r}; a metre-based CRS is required")
+        problem = mosaic_crs_problem(v)
+        if problem:
+            raise ValueError(problem)
         return v
 
     @field_validator("area")
@@ -439,6 +430,26 @@ def errors_of(exc: ValidationError) -> list[tuple[str, str]]:
             loc, msg = ctx.field, ctx.message
         out.append((loc, msg))
     return out
+
+
+@functools.lru_cache(maxsize=512)
+def mosaic_crs_problem(text: str) -> str | None:
+    """Why ``text`` cannot be a mosaic CRS (unknown, not projected, not in metres), or None. Cached:
+    PROJ takes milliseconds to look a CRS up, tens of them to say it does not know one."""
+    from pyproj import CRS
+    from pyproj.exceptions import CRSError as PyprojCRSError
+
+    try:
+        crs = CRS.from_user_input(text)
+    except PyprojCRSError as exc:
+        return unknown_crs(text, exc)
+    horiz = crs.sub_crs_list[0] if crs.is_compound else crs
+    if not horiz.is_projected:
+        return f"mosaic CRS {text!r} is not projected; pointmill grids are in metres"
+    unit = horiz.axis_info[0].unit_name
+    if unit not in ("metre", "meter"):
+        return f"mosaic CRS {text!r} has units {unit!r}; a metre-based CRS is required"
+    return None
 
 
 # -- every error in one round, named so that a user can act on it ------------------------------

@@ -42,6 +42,17 @@ def city(tmp_path_factory):
     return root, paths
 
 
+@pytest.fixture(scope="module")
+def scheduler():
+    """One small cluster (threads, on tcp) that the module's in-process runs join with --scheduler,
+    instead of each starting a LocalCluster of its own (test 3 starts its own, through Ctrl-C)."""
+    from distributed import LocalCluster
+
+    with LocalCluster(n_workers=1, threads_per_worker=1, processes=False, protocol="tcp", dashboard_address=None,
+                      scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"}) as cluster:
+        yield cluster.scheduler_address
+
+
 def strip_crs(src: Path, dst: Path) -> None:
     las = laspy.read(str(src))
     h = laspy.LasHeader(point_format=las.header.point_format, version=las.header.version)
@@ -59,36 +70,43 @@ def run_cli(capsys, *argv):
 
 # -- 1. no hidden state beside the output ---------------------------------------------------------
 @pytest.mark.cluster
-def test_1_assume_crs_on_the_retry_applies_and_other_inputs_are_not_part_of_the_job(city, tmp_path, capsys):
-    root, _ = city
+def test_1_assume_crs_on_the_retry_applies_and_other_inputs_are_not_part_of_the_job(city, tmp_path, capsys,
+                                                                                      scheduler):
+    root, paths = city
     out = tmp_path / "n.zarr"
-    rc, _, err = run_cli(capsys, "run", "--input", root / "nocrs", "--out", out, "--tile", 100, "--workers", 1,
-                         "--quiet")
+    rc, _, err = run_cli(capsys, "run", "--input", root / "nocrs", "--out", out, "--tile", 100, "--scheduler",
+                         scheduler, "--quiet")
     assert rc == 2 and err.strip().endswith("pointmill: error: --crs: no input file has a usable CRS; give "
                                             "--assume-crs for the files that carry none (e.g. --assume-crs EPSG:2154)")
     assert f"quarantined {root / 'nocrs' / 'a.laz'}: the file has no CRS" in err
     # the retry the error suggests works: the quarantine kept in the catalogue does not stick
     rc, stdout, err = run_cli(capsys, "run", "--input", root / "nocrs", "--out", out, "--tile", 100,
-                              "--assume-crs", "EPSG:25832", "--workers", 1, "--quiet")
+                              "--assume-crs", "EPSG:25832", "--scheduler", scheduler, "--quiet")
     assert rc == 0 and "state: succeeded" in stdout, err
     assert f"catalogue {tmp_path / 'n.catalog.sqlite'} (kept beside the output; scan 2: 1 changed; 1 usable file)" in err
     assert "mosaic CRS EPSG:25832: the CRS of every input file" in err
 
     # inputs do not pile up: a second run with other inputs is about those only
     mix = tmp_path / "mix.zarr"
-    rc, _, err = run_cli(capsys, "run", "--input", root / "west", "--out", mix, "--tile", 100, "--workers", 1,
-                         "--quiet")
+    rc, _, err = run_cli(capsys, "run", "--input", root / "west", "--out", mix, "--tile", 100, "--scheduler",
+                         scheduler, "--quiet")
     assert rc == 0, err
-    rc, _, err = run_cli(capsys, "run", "--input", root / "east", "--out", mix, "--tile", 100, "--workers", 1,
-                         "--quiet")
+    rc, _, err = run_cli(capsys, "run", "--input", root / "east", "--out", mix, "--tile", 100, "--scheduler",
+                         scheduler, "--quiet")
     assert rc == 2 and "2 left out (not among this run's inputs)" in err
     assert (f"{mix} holds another job, so it cannot be resumed: --restart replaces it with this one (or write to "
             f"another --out)") in err
-    rc, _, err = run_cli(capsys, "run", "--input", root / "east", "--out", mix, "--tile", 100, "--workers", 1,
-                         "--quiet", "--restart")
-    assert rc == 0, err
+    rc, stdout, err = run_cli(capsys, "run", "--input", root / "east", "--out", mix, "--tile", 100, "--scheduler",
+                              scheduler, "--quiet", "--restart")
+    assert rc == 0 and "state: succeeded; 2/2 chunks: 2 computed, 0 failed" in stdout, err
     layout = zarr.open_group(str(mix), mode="r").attrs["pointmill:layout"]
     assert layout["tiles"][0] == layout["tiles"][2] == 5001  # the east column only
+    # item 7: the summary's point counts agree with the files' headers, and its rate is a rate
+    in_files = sum(laspy.open(str(p)).header.point_count for p in paths if "_5001_" in p.name)
+    used = int(re.search(r"; ([\d,]+) points in ", stdout).group(1).replace(",", ""))
+    assert float(re.search(r"\(([\d.]+) M points/s\)", stdout).group(1)) > 0
+    assert used == in_files or (f"the input files hold {in_files:,} points; {in_files - used:,} "
+                                f"{'is' if in_files - used == 1 else 'are'} not in the mosaic") in stdout
 
 
 def test_1_catalog_scan_assume_crs_applies_to_files_it_already_knows(city, tmp_path, capsys):
@@ -114,7 +132,8 @@ def far_apart(tmp_path_factory):
 
 
 @pytest.mark.cluster
-def test_2_files_far_apart_are_refused_with_their_groups_then_an_area_picks_one(far_apart, tmp_path, capsys):
+def test_2_files_far_apart_are_refused_with_their_groups_then_an_area_picks_one(far_apart, tmp_path, capsys,
+                                                                                scheduler):
     out = tmp_path / "far.zarr"
     rc, _, err = run_cli(capsys, "run", "--input", far_apart / "in", "--out", out, "--tile", 100, "--quiet")
     assert rc == 2 and not out.exists()
@@ -127,7 +146,7 @@ def test_2_files_far_apart_are_refused_with_their_groups_then_an_area_picks_one(
                      r"\[700000, 5800000, 700100, 5800100\]\n", err)
     assert "pick one: give its area (--area XMIN YMIN XMAX YMAX with pointmill run --input" in err
     rc, stdout, err = run_cli(capsys, "run", "--input", far_apart / "in", "--out", out, "--tile", 100, "--quiet",
-                              "--area", 500000, 5700000, 500100, 5700100, "--workers", 1)
+                              "--area", 500000, 5700000, 500100, 5700100, "--scheduler", scheduler)
     assert rc == 0 and "state: succeeded; 1/1 chunks" in stdout, err
 
 
@@ -185,7 +204,7 @@ def _interrupt_after_first_chunk(cmd, env, cwd):
 @pytest.mark.cluster
 @pytest.mark.slow
 def test_3_ctrl_c_stops_in_one_line_and_the_same_command_resumes(city, tmp_path):
-    root, paths = city
+    root, _ = city
     out = tmp_path / "r.zarr"
     cmd = [sys.executable, "-m", "pointmill.service.cli", "run", "--input", str(root / "tiles"), "--out", str(out),
            "--tile", "50", "--workers", "1"]
@@ -209,16 +228,6 @@ def test_3_ctrl_c_stops_in_one_line_and_the_same_command_resumes(city, tmp_path)
     once_more = subprocess.run(cmd + ["--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
     assert once_more.returncode == 0 and ("state: succeeded; all 16 chunks were already done from the same inputs: "
                                           "nothing to compute (--restart recomputes everything)") in once_more.stdout
-    # item 7: the summary's point counts agree with the files' headers
-    restart = subprocess.run(cmd + ["--quiet", "--restart"], capture_output=True, text=True, env=env, cwd=tmp_path,
-                             timeout=600)
-    assert restart.returncode == 0 and "16/16 chunks: 16 computed, 0 failed" in restart.stdout
-    in_files = sum(laspy.open(str(p)).header.point_count for p in paths)
-    used = int(re.search(r"; ([\d,]+) points in ", restart.stdout).group(1).replace(",", ""))
-    rate = float(re.search(r"\(([\d.]+) M points/s\)", restart.stdout).group(1))
-    assert rate > 0
-    if used != in_files:
-        assert f"the input files hold {in_files:,} points; {in_files - used:,} " in restart.stdout
 
 
 # -- 4. the README's service quick start -------------------------------------------------------------
@@ -265,21 +274,27 @@ def _free_port() -> int:
 
 @pytest.mark.cluster
 @pytest.mark.slow
-def test_4_the_readme_service_quick_start_works_as_printed(city, tmp_path):
+def test_4_the_readme_service_quick_start_works_as_printed(tmp_path, scheduler):
     """The README's commands, in order, in a fresh folder; `pointmill demo --out demo` is replaced by
-    a small demo folder of the same shape (city.toml, its catalogue and mosaic) to keep this cheap."""
+    a small demo folder of the same shape (city.toml, its catalogue and mosaic) to keep this cheap,
+    and the service joins the module's cluster (POINTMILL_SCHEDULER) instead of starting one."""
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
+    from pointmill.service.job import run_serial
+    from pointmill.service.spec import JobSpec
+
     demo = tmp_path / "demo"
     write_scene(demo / "tiles", seed=3, kind="urban", bounds=BOUNDS, density=1.0, tile=100.0)
-    rc = main(["run", "--input", str(demo / "tiles"), "--out", str(demo / "city.zarr"), "--tile", "100",
-               "--workers", "1", "--quiet"])
-    assert rc == 0
+    with Catalog(demo / "city.catalog.sqlite") as cat:
+        scan(cat, [demo / "tiles"])
     (demo / "city.toml").write_text('catalog = "city.catalog.sqlite"\noutput = "city.zarr"\ncrs = "EPSG:25832"\n'
                                     'tile = 100\ncell = 1\n')
+    run_serial(JobSpec.from_toml(demo / "city.toml"))  # the demo's mosaic
     block = readme_block("service quick start")
     assert "pointmill serve" in block and "pointmill token" in block and "from pointmill import Client" in block
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PYTEST", "POINTMILL_"))}
-    env.update(POINTMILL_PORT=str(port), POINTMILL_URL=f"http://127.0.0.1:{port}", POINTMILL_N_WORKERS="1",
+    env.update(POINTMILL_PORT=str(port), POINTMILL_URL=f"http://127.0.0.1:{port}", POINTMILL_SCHEDULER=scheduler,
                PATH=f"{Path(sys.executable).parent}{os.pathsep}{env.get('PATH', '')}")
     serve = re.search(r"^(pointmill serve .*?)\s+# in a second terminal.*$", block, re.M)
     assert serve, "the README starts the service in a second terminal"
@@ -414,16 +429,19 @@ def test_7_running_chunks_count_by_their_stage():
 
 
 @pytest.mark.cluster
-def test_7_workers_report_stages_and_points_read_before_a_chunk_is_done(tmp_path):
+def test_7_workers_report_stages_and_points_read_before_a_chunk_is_done(tmp_path, scheduler):
     """Progress moves within seconds: a chunk's stages reach the driver while it runs."""
+    from distributed import Client
+
     from pointmill.service.runner import run_job
     from pointmill.service.store import MemoryLedger
 
     from .test_runner import FakePrepared, tasks_for
 
     snaps = []
-    rep = run_job(None, prepared=FakePrepared(tasks_for(1), tmp_path), chunk_fn=_staged_chunk, n_workers=1,
-                  ledger=MemoryLedger(), progress=snaps.append, progress_interval=0.05)
+    with Client(scheduler) as client:
+        rep = run_job(None, prepared=FakePrepared(tasks_for(1), tmp_path), chunk_fn=_staged_chunk, client=client,
+                      ledger=MemoryLedger(), progress=snaps.append, progress_interval=0.05)
     assert rep.state.value == "succeeded"
     running = [p for p in snaps if p.done == 0 and p.stages]
     assert any(p.stages == {"noise": 1} and p.points_read == 1234 and 0 < p.fraction < 1 for p in running), snaps
@@ -477,7 +495,7 @@ def test_8_plan_shows_the_grid_crs_output_and_the_skipped_empty_tiles(far_apart,
 
 
 @pytest.mark.cluster
-def test_8_the_mosaic_report_names_transforms_quarantines_and_warnings(city, tmp_path, capsys):
+def test_8_the_mosaic_report_names_transforms_quarantines_and_warnings(city, tmp_path, capsys, scheduler):
     from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
 
     root, _ = city
@@ -486,7 +504,8 @@ def test_8_the_mosaic_report_names_transforms_quarantines_and_warnings(city, tmp
                 crs_of=lambda ti, tj: "EPSG:25833")
     out = tmp_path / "rep.zarr"
     rc, stdout, err = run_cli(capsys, "run", "--input", root / "tiles", root / "nocrs", tmp_path / "utm33", "--out",
-                              out, "--tile", 100, "--workers", 1, "--quiet", "--report", tmp_path / "rep.json")
+                              out, "--tile", 100, "--scheduler", scheduler, "--quiet", "--report",
+                              tmp_path / "rep.json")
     assert rc == 0, err
     assert "the others (EPSG:25833 (1 file)) are reprojected into it" in err
     rep = zarr.open_group(str(out), mode="r").attrs["pointmill:report"]
