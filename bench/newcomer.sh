@@ -20,7 +20,7 @@ mkdir -p "$log"
 t_start=$SECONDS
 step_t=$SECONDS
 
-step() { printf '%-58s' "$1"; step_t=$SECONDS; }
+step() { printf '%-62s ' "$1"; step_t=$SECONDS; }
 ok() { echo "ok ($((SECONDS - step_t)) s)${1:+ $1}"; }
 fail() { echo "FAILED: $1"; echo "  logs in $log"; exit 1; }
 expect() {  # expect FILE PATTERN...: every pattern (extended regex) found in FILE

@@ -66,6 +66,12 @@ def _check_catalog(cat, spec: JobSpec, limits) -> None:
     if area is None:
         if not any(True for _ in cat.files("ok")):
             raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
+        if spec.mode != "incremental":  # files far apart, a mostly empty area: a 422 listing the groups
+            from pointmill.catalog.grid import TileGrid
+
+            from .preflight import check_data_extent
+
+            check_data_extent(cat, spec, TileGrid(spec.tile, spec.cell))
         if limits is not None:
             try:
                 bbox = catalog_extent(cat, spec.crs)

@@ -323,7 +323,8 @@ class JobSpec(_Strict):
             NoiseParams(**v)
         except ValidationError as exc:
             err = exc.errors()[0]
-            raise OptionError(f"noise.{'.'.join(map(str, err['loc']))}", err["msg"]) from None
+            loc = ".".join(map(str, err["loc"]))
+            raise OptionError(f"noise.{loc}" if loc else "noise", err["msg"].removeprefix("Value error, ")) from None
         return v
 
     @field_validator("morphology")
@@ -335,7 +336,8 @@ class JobSpec(_Strict):
             MorphologyParams(**v)
         except ValidationError as exc:
             err = exc.errors()[0]
-            raise OptionError(f"morphology.{'.'.join(map(str, err['loc']))}", err["msg"]) from None
+            loc = ".".join(map(str, err["loc"]))
+            raise OptionError(f"morphology.{loc}" if loc else "morphology", err["msg"].removeprefix("Value error, ")) from None
         return v
 
     @model_validator(mode="after")

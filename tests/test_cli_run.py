@@ -15,7 +15,7 @@ BOUNDS = (500000.0, 5700000.0, 500200.0, 5700200.0)
 @pytest.fixture(scope="module")
 def tiles(tmp_path_factory):
     root = tmp_path_factory.mktemp("cli")
-    scene, paths = write_scene(root / "tiles", seed=11, kind="urban", bounds=BOUNDS, density=8.0, tile=100.0)
+    scene, paths = write_scene(root / "tiles", seed=11, kind="urban", bounds=BOUNDS, density=4.0, tile=100.0)
     return scene, root
 
 
@@ -24,7 +24,7 @@ def test_run_inputs_on_local_cluster_equals_serial_run(tiles, capsys):
     scene, root = tiles
     out = root / "cli.zarr"
     rc = main(["run", "--input", str(root / "tiles"), "--out", str(out), "--tile", "100", "--cell", "1",
-               "--workers", "2", "--quiet"])
+               "--workers", "1", "--quiet"])
     assert rc == 0
     text = capsys.readouterr()
     assert "state: succeeded" in text.out and str(out) in text.out

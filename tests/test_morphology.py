@@ -381,4 +381,4 @@ def test_job_spec_validates_morphology_options():
         with pytest.raises(SpecError) as exc:
             JobSpec.parse(dict(base, morphology=bad))
         field, msg = exc.value.errors[0]
-        assert field == "morphology" and name in msg
+        assert field.split(".")[0] == "morphology" and name in field + msg
