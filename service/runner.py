@@ -76,6 +76,7 @@ class _Driver:
         self.events_topic: str | None = f"pointmill-progress-{self.token}"
         self.live_stage: dict[str, str] = {}
         self.live_read: dict[str, int] = {}
+        self.live_lock = threading.Lock()  # on_event runs on the client's event loop thread
         self.points_read_done = 0
 
     # -- main loop ------------------------------------------------------------------------
@@ -115,9 +116,10 @@ class _Driver:
         key = msg.get("key")
         if key not in self.futures:
             return  # finished, cancelled or from an earlier attempt
-        self.live_stage[key] = str(msg.get("stage"))
-        if isinstance(msg.get("points"), int):
-            self.live_read[key] = msg["points"]
+        with self.live_lock:
+            self.live_stage[key] = str(msg.get("stage"))
+            if isinstance(msg.get("points"), int):
+                self.live_read[key] = msg["points"]
 
     def _loop(self):
         last_progress = -1e9
@@ -238,8 +240,9 @@ class _Driver:
     def submit(self, a: Submit):
         task = self.tasks[a.key]
         self.ledger.start(a.key, getattr(task, "fingerprint", None))
-        self.live_stage.pop(a.key, None)
-        self.live_read.pop(a.key, None)
+        with self.live_lock:
+            self.live_stage.pop(a.key, None)
+            self.live_read.pop(a.key, None)
         fut = self.client.submit(execute_chunk, self.chunk_fn, task, self.ctx,
                                  key=f"pointmill-{self.token}-{a.key}-{a.attempt}", pure=False, retries=0,
                                  events=self.events_topic)
@@ -249,11 +252,11 @@ class _Driver:
 
     def mark(self, a: MarkChunk):
         o = self.outcomes.pop(a.key, {})
-        self.live_stage.pop(a.key, None)
-        read = self.live_read.pop(a.key, 0)
+        with self.live_lock:
+            self.live_stage.pop(a.key, None)
+            read = self.live_read.pop(a.key, 0)
         if a.state in (ChunkState.DONE, ChunkState.EMPTY):
             self.points_read_done += read
-        if a.state in (ChunkState.DONE, ChunkState.EMPTY):
             f = o.get("fields", {})
             self.ledger.finish(a.key, a.state, worker=o.get("worker"), points=f.get("points", 0),
                                seconds=f.get("seconds") or o.get("seconds"), timings=f.get("timings"))
@@ -289,7 +292,9 @@ class _Driver:
         c = self.m.counts()
         elapsed = max(1e-9, self.clock() - self.t0)
         cps = self.chunks_now / elapsed
-        live = {k: s for k, s in list(self.live_stage.items()) if k in self.futures}
+        with self.live_lock:
+            live = {k: s for k, s in self.live_stage.items() if k in self.futures}
+            reading = sum(v for k, v in self.live_read.items() if k in self.futures)
         starts = stage_fractions(self.timings)
         partial = sum(starts.get(s, 0.0) for s in live.values())  # running chunks, by their stage
         remaining = None if c.total is None else max(0.0, c.total - c.finished - partial)
@@ -300,7 +305,7 @@ class _Driver:
         fraction = None
         if c.total:
             fraction = min(1.0, (c.finished + partial) / c.total)
-        points_read = self.points_read_done + sum(v for k, v in list(self.live_read.items()) if k in self.futures)
+        points_read = self.points_read_done + reading
         return Progress(state=self.m.state.value, total=c.total, done=c.complete, failed=c.failed,
                         running=c.running, retrying=c.retrying, skipped=c.skipped, points=c.points,
                         elapsed=elapsed, points_per_s=c.points / elapsed, chunks_per_s=cps, eta_s=eta,
