@@ -79,6 +79,12 @@ class _Driver:
         self.lost_read: dict[tuple[str, str], dict] = {}  # (path, kind) -> lost_files entry (read stage)
         self.attempts = _AttemptTracker(client, f"pointmill-{self.token}-")
         self.watch = _SchedulerWatch(client, scheduler_grace, clock)
+        # stage events from the workers (workers/events.py): chunk key -> stage, points read
+        self.events_topic: str | None = f"pointmill-progress-{self.token}"
+        self.live_stage: dict[str, str] = {}
+        self.live_read: dict[str, int] = {}
+        self.live_lock = threading.Lock()  # on_event runs on the client's event loop thread
+        self.points_read_done = 0
 
     # -- main loop ------------------------------------------------------------------------
     def run(self):
@@ -90,6 +96,39 @@ class _Driver:
         self.ctx = self.client.submit(_identity, self.prepared.context, key=f"pointmill-context-{self.token}",
                                       pure=False)
         self.ac = as_completed([], with_results=True, raise_errors=False)
+        self._subscribe()
+        try:
+            self._loop()
+        finally:
+            self._unsubscribe()
+
+    def _subscribe(self):
+        try:
+            self.client.subscribe_topic(self.events_topic, self.on_event)
+        except Exception:  # noqa: BLE001 - progress by whole chunks only
+            self.events_topic = None
+
+    def _unsubscribe(self):
+        if self.events_topic is not None:
+            try:
+                self.client.unsubscribe_topic(self.events_topic)
+            except Exception:  # noqa: BLE001
+                pass
+
+    def on_event(self, event):
+        """A stage event of a chunk in flight (called on the client's event loop thread)."""
+        msg = event[1] if isinstance(event, (tuple, list)) and len(event) == 2 else event
+        if not isinstance(msg, dict):
+            return
+        key = msg.get("key")
+        if key not in self.futures:
+            return  # finished, cancelled or from an earlier attempt
+        with self.live_lock:
+            self.live_stage[key] = str(msg.get("stage"))
+            if isinstance(msg.get("points"), int):
+                self.live_read[key] = msg["points"]
+
+    def _loop(self):
         last_progress = -1e9
         last_resize = self.clock()
         self.apply(self.m.handle(Start(self.clock())))
@@ -219,7 +258,10 @@ class _Driver:
     def submit(self, a: Submit):
         task = self.tasks[a.key]
         self.ledger.start(a.key, getattr(task, "fingerprint", None))
-        fut = self.client.submit(execute_announced, self.chunk_fn, task, self.ctx,
+        with self.live_lock:
+            self.live_stage.pop(a.key, None)
+            self.live_read.pop(a.key, None)
+        fut = self.client.submit(execute_announced, self.chunk_fn, task, self.ctx, self.events_topic,
                                  key=f"pointmill-{self.token}-{a.key}-{a.attempt}", pure=False, retries=0)
         self.futures[a.key] = fut
         self.by_future[fut.key] = a.key
@@ -227,7 +269,11 @@ class _Driver:
 
     def mark(self, a: MarkChunk):
         o = self.outcomes.pop(a.key, {})
+        with self.live_lock:
+            self.live_stage.pop(a.key, None)
+            read = self.live_read.pop(a.key, 0)
         if a.state in (ChunkState.DONE, ChunkState.EMPTY):
+            self.points_read_done += read
             f = o.get("fields", {})
             self.ledger.finish(a.key, a.state, worker=o.get("worker"), points=f.get("points", 0),
                                seconds=f.get("seconds") or o.get("seconds"), timings=f.get("timings"))
@@ -263,16 +309,29 @@ class _Driver:
 
     # -- reporting -------------------------------------------------------------------------
     def snapshot(self) -> Progress:
+        from .progress import stage_fractions
+
         c = self.m.counts()
         elapsed = max(1e-9, self.clock() - self.t0)
         cps = self.chunks_now / elapsed
-        remaining = None if c.total is None else max(0, c.total - c.finished)
+        with self.live_lock:
+            live = {k: s for k, s in self.live_stage.items() if k in self.futures}
+            reading = sum(v for k, v in self.live_read.items() if k in self.futures)
+        starts = stage_fractions(self.timings)
+        partial = sum(starts.get(s, 0.0) for s in live.values())  # running chunks, by their stage
+        remaining = None if c.total is None else max(0.0, c.total - c.finished - partial)
+        worked = self.chunks_now + partial  # chunks' worth of work done by this run
         eta = None
-        if remaining is not None and (cps > 0 or remaining == 0):
-            eta = remaining / cps if remaining else 0.0
+        if remaining is not None and (worked > 0 or remaining == 0):
+            eta = remaining * elapsed / worked if remaining else 0.0
+        fraction = None
+        if c.total:
+            fraction = min(1.0, (c.finished + partial) / c.total)
+        points_read = self.points_read_done + reading
         return Progress(state=self.m.state.value, total=c.total, done=c.complete, failed=c.failed,
                         running=c.running, retrying=c.retrying, skipped=c.skipped, points=c.points,
-                        elapsed=elapsed, points_per_s=c.points / elapsed, chunks_per_s=cps, eta_s=eta)
+                        elapsed=elapsed, points_per_s=c.points / elapsed, chunks_per_s=cps, eta_s=eta,
+                        stages=dict(Counter(live.values())), points_read=points_read, fraction=fraction)
 
     def report(self) -> JobReport:
         c = self.m.counts()
@@ -334,7 +393,7 @@ class _Driver:
 ATTEMPT_TOPIC = "pointmill-attempt"
 
 
-def execute_announced(chunk_fn, task, context) -> dict:
+def execute_announced(chunk_fn, task, context, events: str | None = None) -> dict:
     """:func:`~service.outcome.execute_chunk`, after telling the scheduler (an event on
     :data:`ATTEMPT_TOPIC`) that this worker starts this task: the driver counts an attempt lost
     when the worker dies before the task ends, which Dask itself retries without a trace."""
@@ -345,12 +404,12 @@ def execute_announced(chunk_fn, task, context) -> dict:
         w = get_worker()
         msg = {"key": str(w.get_current_task()), "worker": w.address}
     except Exception:  # noqa: BLE001 - not on a worker (tests calling directly): nothing to count
-        return execute_chunk(chunk_fn, task, context)
+        return execute_chunk(chunk_fn, task, context, events)
     try:  # a round trip, so that the scheduler has it even if this process dies the next instant
         sync(w.loop, w.scheduler.log_event, topic=ATTEMPT_TOPIC, msg=msg, callback_timeout=10)
     except Exception:  # noqa: BLE001 - an old scheduler: the batched stream (may lose an instant death)
         w.log_event(ATTEMPT_TOPIC, msg)
-    return execute_chunk(chunk_fn, task, context)
+    return execute_chunk(chunk_fn, task, context, events)
 
 
 class _EventHub:

@@ -66,6 +66,12 @@ def _check_catalog(cat, spec: JobSpec, limits) -> None:
     if area is None:
         if not any(True for _ in cat.files("ok")):
             raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
+        if spec.mode != "incremental":  # files far apart, a mostly empty area: a 422 listing the groups
+            from pointmill.catalog.grid import TileGrid
+
+            from .preflight import check_data_extent
+
+            check_data_extent(cat, spec, TileGrid(spec.tile, spec.cell))
         if limits is not None:
             from pointmill.catalog.crs import misplaced_files
 
@@ -111,7 +117,7 @@ class Service:
 
         self.settings = settings
         self.store = store if store is not None else open_store(settings.store)
-        self.auth = Authenticator(settings.all_tokens())
+        self.auth = Authenticator(settings.tokens, settings.tokens_file)  # the file is read again when it changes
         self.roots = settings.roots()
         self.limits = settings.limits
         self._client = client

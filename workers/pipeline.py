@@ -21,6 +21,7 @@ from pointmill.catalog.grid import MosaicLayout
 from pointmill.catalog.plan import ChunkTask
 
 from . import raster
+from .events import stage
 from .chunk import CLASS_GROUND, CLASS_NOISE, PointChunk
 from .reader import read_chunk
 from .writer import DTM_FILLED, MosaicWriter
@@ -114,10 +115,12 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     cls = chunk.classification.copy()
     noise_params = ctx.noise_params
     if len(chunk) and getattr(noise_params, "enabled", True):
+        stage("noise")
         noise = classify_noise(chunk.x, chunk.y, chunk.z, noise_params, origin=chunk.origin)
         cls[noise] = CLASS_NOISE
     t["noise"] = time.perf_counter() - tic
 
+    stage("ground")
     tic = time.perf_counter()
     valid = cls != CLASS_NOISE
     ground = np.zeros(len(chunk), bool)
@@ -140,10 +143,12 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     if want_dsm or want_dtm:
         top = raster.highest(win, chunk.x[valid], chunk.y[valid], chunk.z[valid])
     if want_dsm:
+        stage("dsm")
         layers["dsm"] = raster.fill_small_holes(top, ctx.dsm_fill_holes)
     t["dsm"] = time.perf_counter() - tic
     tic = time.perf_counter()
     if want_dtm:
+        stage("dtm")
         # only the tile is interpolated, unless the morphology stage needs heights above
         # ground across the buffer; cells with returns are filled as far as max_gap
         d = raster.dtm(win, chunk.x[ground], chunk.y[ground], chunk.z[ground], max_gap=ctx.dtm_max_gap,
@@ -157,6 +162,7 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     out = PointChunk(chunk.x, chunk.y, chunk.z, cls, chunk.return_number, chunk.number_of_returns,
                      chunk.origin, chunk.bounds, chunk.tile_bounds, chunk.crs_wkt, chunk.extra)
     if "morphology" in ctx.products:
+        stage("morphology")
         tic = time.perf_counter()
         from .morphology_stage import morphology_layers
 
@@ -209,22 +215,28 @@ def _writer(ctx: JobContext) -> MosaicWriter:
 def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
     """Read, process and write one chunk. Raises on failure (the runner retries)."""
     t0 = time.perf_counter()
+    stage("read")
     chunk, stats = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms)
     t_read = time.perf_counter() - t0
     n_tile = int(chunk.in_tile().sum()) if len(chunk) else 0
+    stage("read", points=int(stats["points_read"]), done=True)
     if len(chunk):
         prod = process_points(chunk, ctx)
         layers, timings = prod.layers, prod.timings
     else:
         layers, timings = _empty_layers(ctx), {}
+    stage("write")
     tic = time.perf_counter()
     tiles = crop_tile(ctx, layers)
     _writer(ctx).write_tile(task.ti, task.tj, tiles)
     timings["write"] = time.perf_counter() - tic
     timings["read"] = t_read
+    # empty: the tile holds no cell with data (a tile without points of its own may still hold
+    # terrain filled from the buffer's ground points)
+    has_data = n_tile > 0 or any(np.isfinite(tiles[k]).any() for k in ("dsm", "dtm", "chm") if k in tiles)
     return ChunkResult(
         key=task.key, points=n_tile, seconds=time.perf_counter() - t0,
-        status="done" if n_tile else "empty", timings=timings, points_read=stats["points_read"],
+        status="done" if has_data else "empty", timings=timings, points_read=stats["points_read"],
         warnings=_product_warnings(ctx, tiles, n_tile),
         worker=f"{socket.gethostname()}:{os.getpid()}", transforms=stats["transforms"],
         lost=stats.get("lost", []),
