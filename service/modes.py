@@ -69,6 +69,8 @@ def output_state(output: str) -> str:
         attrs = read_attrs(output)  # Zarr v2 or v3, local or behind a URL
     except Exception:  # noqa: BLE001 - not a Zarr group (or nothing at a URL: object stores have no folders)
         return "absent" if "://" in output else "other"
+    if "pointmill:layout" not in attrs and "pointmill:creating" in attrs:
+        return "absent"  # a creation that never finished (workers.writer.is_stub): made again from scratch
     return "mosaic" if "pointmill:layout" in attrs else "other"
 
 
@@ -87,10 +89,9 @@ def check_mode(spec: JobSpec) -> str:
 def replace_output(output: str) -> None:
     """Delete the mosaic at ``output``: renamed aside first (atomic), then removed."""
     if "://" in output:
-        import fsspec
+        from pointmill.workers.store import open_store
 
-        fs, path = fsspec.core.url_to_fs(output)
-        fs.rm(path, recursive=True)
+        open_store(output).remove()
         return
     p = Path(output)
     trash = p.with_name(f".{p.name}.replaced-{os.getpid()}-{threading.get_ident()}")

@@ -256,10 +256,10 @@ def test_stage_lists_are_checked():
                 [{"type": "ground", "preset": ["urban"]}]):
         with pytest.raises(SpecError):
             JobSpec.parse({**BASE, "stages": bad})
-    # the shorthand tables keep naming their fields as before
+    # the shorthand tables name their fields (noise and morphology: the first bad one)
     with pytest.raises(SpecError) as e:
         JobSpec.parse({**BASE, "ground": {"slope": -1}, "dtm": {"thin": 0.3}, "noise": {"sor_k": 0}})
-    assert {f for f, _ in e.value.errors} == {"ground.slope", "dtm.thin", "noise"}
+    assert {f for f, _ in e.value.errors} == {"ground.slope", "dtm.thin", "noise.sor_k"}
 
 
 def test_make_stage_validates_like_a_job():

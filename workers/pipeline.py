@@ -22,6 +22,7 @@ from pointmill.catalog.plan import ChunkTask
 
 from . import raster
 from .chunk import PointChunk
+from .events import stage as stage_event
 from .reader import read_chunk
 from .stages import Layer, Stage, stage_windows
 from .writer import MosaicWriter
@@ -86,6 +87,7 @@ class ChunkResult:
     points_read: int = 0
     worker: str = ""
     transforms: dict[str, str] = field(default_factory=dict)
+    lost: list[dict] = field(default_factory=list)  # files whose decoded points were partly left out (reader)
 
 
 @dataclass
@@ -109,6 +111,7 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     win = replace(ctx.window, origin=tuple(chunk.origin))
     layers: dict[str, np.ndarray] = {}
     for stage, (final, margin) in zip(ctx.stages, ctx.stage_windows):
+        stage_event(stage.type)  # progress: the chunk enters this stage
         tic = time.perf_counter()
         chunk, layers = stage(chunk, layers, replace(win, final=final, margin=margin))
         t[stage.type] = time.perf_counter() - tic
@@ -153,24 +156,39 @@ def _writer(ctx: JobContext) -> MosaicWriter:
 def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
     """Read, process and write one chunk. Raises on failure (the runner retries)."""
     t0 = time.perf_counter()
+    stage_event("read")
     chunk, stats = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms)
     t_read = time.perf_counter() - t0
     n_tile = int(chunk.in_tile().sum()) if len(chunk) else 0
+    stage_event("read", points=int(stats["points_read"]), done=True)
     if len(chunk):
         prod = process_points(chunk, ctx)
         layers, timings = prod.layers, prod.timings
     else:
         layers, timings = _empty_layers(ctx), {}
+    stage_event("write")
     tic = time.perf_counter()
     tiles = crop_tile(ctx, layers)
     _writer(ctx).write_tile(task.ti, task.tj, tiles)
     timings["write"] = time.perf_counter() - tic
     timings["read"] = t_read
+    # empty: the tile holds no cell with data (a tile without points of its own may still hold
+    # terrain filled from the buffer's ground points)
+    has_data = n_tile > 0 or any(np.isfinite(tiles[k]).any() for k in ("dsm", "dtm", "chm") if k in tiles)
     return ChunkResult(
         key=task.key, points=n_tile, seconds=time.perf_counter() - t0,
-        status="done" if n_tile else "empty", timings=timings, points_read=stats["points_read"],
+        status="done" if has_data else "empty", timings=timings, points_read=stats["points_read"],
+        warnings=_product_warnings(ctx, tiles, n_tile),
         worker=f"{socket.gethostname()}:{os.getpid()}", transforms=stats["transforms"],
+        lost=stats.get("lost", []),
     )
+
+
+def _product_warnings(ctx: JobContext, tiles: dict, n_tile: int) -> list[str]:
+    """What a chunk with points in its tile could not make (the report's ``warnings``)."""
+    if not n_tile or "dtm" not in tiles or not np.isnan(tiles["dtm"]).all():
+        return []
+    return [f"no ground point in the chunk (ground method {ctx.ground_method!r}): its DTM and CHM are empty"]
 
 
 def _empty_layers(ctx: JobContext) -> dict[str, np.ndarray]:
