@@ -191,6 +191,14 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         # files whose footprint lies far outside the mosaic CRS's area of use (a wrong CRS tag) are
         # left out of the extent and the plan, and reported (lost_files)
         misplaced = misplaced_files(catalog, spec.crs)
+        if misplaced:  # a correct tag and a wrong mosaic CRS (no datum shift known): refused, not set aside
+            from .preflight import check_transforms
+
+            far = [catalog.get(i) for i in sorted(misplaced)]
+            far_wkt = CRS.from_user_input(spec.crs).to_wkt("WKT2_2019")
+            check_transforms({src: plan_transform(src, far_wkt, grid_dir=spec.grid_dir, cell=spec.cell,
+                                                  helmert=spec.helmert_for(src))
+                              for src in {r.effective_crs for r in far}}, far, spec.crs)
         if spec.area is None and spec.mode != "incremental":
             from .preflight import check_data_extent
 

@@ -486,11 +486,11 @@ def test_8_plan_shows_the_grid_crs_output_and_the_skipped_empty_tiles(far_apart,
                    f'area = [499500, 5699500, 500600, 5700400]\n')
     capsys.readouterr()
     rc, out, err = run_cli(capsys, "plan", job)
-    lines = out.splitlines()  # the tile with the file and its 8 neighbours, which its buffer reaches
-    assert rc == 0 and len(lines) == 9 and lines[0] == "t_4999_56999  1 file(s)  urban_5000_57000.laz"
-    assert (f"job: 9 chunks of 100 m tiles (buffer 59 m), cell 1 m, CRS EPSG:25832, products dsm,dtm,chm -> "
+    lines = out.splitlines()  # the tile with the file and the 24 around it, which the 151 m buffer reaches
+    assert rc == 0 and len(lines) == 25 and lines[0] == "t_4998_56998  1 file(s)  urban_5000_57000.laz"
+    assert (f"job: 25 chunks of 100 m tiles (buffer 151 m), cell 1 m, CRS EPSG:25832, products dsm,dtm,chm -> "
             f"{tmp_path / 'o.zarr'}") in err
-    assert ("grid: 11 × 9 tiles, 1,100 × 900 cells, x 499500–500600, y 5699500–5700400; 90 tiles without data "
+    assert ("grid: 11 × 9 tiles, 1,100 × 900 cells, x 499500–500600, y 5699500–5700400; 74 tiles without data "
             "skipped") in err
 
 
@@ -530,7 +530,7 @@ def test_8_a_tile_without_points_of_its_own_but_filled_terrain_is_not_reported_e
     with Catalog(tmp_path / "c.sqlite") as cat:
         scan(cat, [tmp_path / "t"])
     spec = JobSpec.parse({"catalog": str(tmp_path / "c.sqlite"), "output": str(tmp_path / "o.zarr"),
-                          "crs": "EPSG:25832", "tile": 20.0, "cell": 1.0, "buffer": 10.0,
+                          "crs": "EPSG:25832", "tile": 20.0, "cell": 1.0, "buffer": 10.0, "allow_seams": True,
                           "area": [500000.0, 5700000.0, 500140.0, 5700100.0], "products": ["dtm"]})
     results = {r.key: r for r in run_serial(spec)}
     g = zarr.open_group(str(tmp_path / "o.zarr"), mode="r")
