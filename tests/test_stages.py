@@ -17,6 +17,7 @@ from pointmill.service.job import prepare_job, run_serial
 from pointmill.service.modes import option_mismatches, processing_options, spec_hash
 from pointmill.service.spec import JobSpec, SpecError
 from pointmill.testing.synthetic import DEFAULT_BOUNDS, write_scene
+from pointmill.workers.events import reporting
 from pointmill.workers.stages import (Layer, Stage, StageRegistryError, describe, make_stage, register,
                                       stage_types, unregister)
 
@@ -117,7 +118,14 @@ min_z = -1000.0
     assert [s.type for s in spec.stages] == ["noise", "ground", "dsm", "point_count"]
     assert spec.products == ["dsm", "point_count"]  # every stage that writes layers
     assert spec.stage("ground").params.window == 12.0
-    run_serial(spec)
+    events = []
+    with reporting(lambda name, info: events.append(name)):
+        results = run_serial(spec)
+    # progress: one event per stage as it starts, by its type, the toy stage too
+    chunks = " ".join(events).replace("read read", "read").split("write")
+    assert [c.split() for c in chunks[:-1]] == [
+        ["read", "noise", "ground", "dsm", "point_count"] if "noise" in r.timings else ["read"] for r in results]
+    assert sum(1 for r in results if "point_count" in r.timings) >= 4
     g = zarr.open_group(str(tmp_path / "m.zarr"), mode="r")
     got = np.asarray(g["point_count"][:])
     assert "dtm" not in g and g.attrs["pointmill:arrays"]["point_count"]["reduction"] == "max"
