@@ -275,3 +275,19 @@ def test_make_stage_validates_like_a_job():
     assert s.method == "csf" and s.neighbourhood(1.0) == s.params.neighbourhood() > 0
     assert make_stage(s.model_dump()) == s
     assert make_stage({"type": "dtm"}).neighbourhood(0.5) == pytest.approx(50.0 + 0.5 + 1e-3)
+
+
+def test_the_readme_stages_example_is_the_tables_example():
+    """README.md's [[stages]] job file is the same job as its city.toml (tables shorthand)."""
+    import re
+    import tomllib
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    tables = re.search(r"```toml\n(# city\.toml.*?)```", text, re.S).group(1)
+    listed = re.search(r"<!-- stages job -->\n```toml\n(.*?)```", text, re.S).group(1)
+    a, b = JobSpec.parse(tomllib.loads(tables)), JobSpec.parse(tomllib.loads(listed))
+    assert [s.type for s in b.stages] == ["noise", "ground", "dsm", "dtm", "chm"]
+    assert [s.canonical() for s in a.stages] == [s.canonical() for s in b.stages]
+    assert a.products == b.products and spec_hash(a) == spec_hash(b)
+    assert a.required_buffer() == b.required_buffer() == 150.0  # at 0.5 m cells (README: buffer)
