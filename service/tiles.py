@@ -371,7 +371,10 @@ def colourise_flags(values: np.ndarray, colours: dict[int, tuple[int, int, int, 
 
 def hillshade(z: np.ndarray, res: float, azimuth: float = 315.0, altitude: float = 45.0,
               z_factor: float = 1.0) -> np.ndarray:
-    """Lambertian hillshade in [0, 1] of a north-up grid of ``res`` cells; NaN where a neighbour is missing."""
+    """Lambertian hillshade in [0, 1] of a north-up grid of ``res`` cells; NaN where a neighbour is missing.
+
+    Not matplotlib's ``LightSource`` (the quicklook's): it rescales each array to its own
+    intensity range, so neighbouring XYZ tiles would not match."""
     if min(z.shape) < 2:
         return np.full(z.shape, np.nan, np.float32)
     gr, gx = np.gradient(z.astype(np.float64) * z_factor, res)  # gr: along rows, i.e. southwards

@@ -1,4 +1,4 @@
-"""One chunk, end to end: read → noise → ground → rasterise (→ morphology) → write.
+"""One chunk, end to end: read → the job's stages, in order (:mod:`workers.stages`) → write.
 
 :func:`run_chunk` is the task every Dask worker runs. Its inputs are a
 :class:`catalog.plan.ChunkTask` (the tile, its buffered box and the files that feed it)

@@ -91,7 +91,7 @@ class Stage(BaseModel):
     def __call__(self, chunk, layers: dict, window) -> tuple[Any, dict]:
         """Run on ``chunk`` (a :class:`workers.chunk.PointChunk`) and the ``layers`` of the stages before.
 
-        ``window`` is the chunk's :class:`workers.raster.RasterWindow` (origin set), with
+        ``window`` is the chunk's :class:`workers.grids.RasterWindow` (origin set), with
         ``final`` (how far beyond the tile this stage's inputs are final) and ``margin`` (how
         far beyond it later stages need its results). Returns the chunk (a new one when
         classes change; never modified in place) and ``layers``, updated in place.
