@@ -143,7 +143,7 @@ def main(argv=None) -> int:
     print(f"points:                     {n_points:,}")
     print(f"decode only (lazrs, 1 core): {md:7.2f} s  {n_points / md / 1e6:6.2f} M pts/s")
     print(f"pipeline serial (1 core):    {ms:7.2f} s  {n_points / ms / 1e6:6.2f} M pts/s per worker")
-    for k in ("read", "noise", "ground", "dsm", "dtm", "morphology", "write"):
+    for k in ("read", "noise", "ground", "dsm", "dtm", "chm", "morphology", "write"):
         if k in stages:
             plain = (f"   ({statistics.median(stages_without[k]):.2f} s without morphology)"
                      if stages_without.get(k) else "")
