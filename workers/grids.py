@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-__all__ = ["CellGrid", "RasterWindow", "bilinear", "global_cells", "sample_bilinear"]
+__all__ = ["CellGrid", "RasterWindow", "global_cells", "sample_bilinear"]
 
 
 def global_cells(v, origin: float, cell: float) -> np.ndarray:
@@ -132,17 +132,13 @@ class CellGrid:
         the grid treat an empty cell as no data, the same as a cell outside the grid, so the
         result does not depend on the extent (which follows the chunk's points)."""
         ox, oy = float(origin[0]), float(origin[1])
-        gx = global_cells(x, ox, cell)
-        gy = global_cells(y, oy, cell)
-        if len(x):
-            c0, r0 = int(gx.min()) - pad, int(gy.min()) - pad
-            nc, nr = int(gx.max()) - c0 + 1 + pad, int(gy.max()) - r0 + 1 + pad
-        else:
-            c0 = r0 = 0
-            nc = nr = 1
-        col = gx - c0
-        row = gy - r0
-        return cls(cell, c0, r0, nr, nc, col, row, row * nc + col, (ox, oy))
+        x = np.ascontiguousarray(x, np.float64)
+        y = np.ascontiguousarray(y, np.float64)
+        if not len(x):
+            e = np.zeros(0, np.int64)
+            return cls(cell, 0, 0, 1, 1, e, e.copy(), e.copy(), (ox, oy))
+        col, row, flat, c0, r0, nr, nc = _bin(x, y, ox, oy, float(cell), int(pad))
+        return cls(cell, int(c0), int(r0), int(nr), int(nc), col, row, flat, (ox, oy))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -179,9 +175,30 @@ class CellGrid:
     def bilinear(self, grid: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Bilinear interpolation between cell centres; NaN cells are left out and the
         remaining weights renormalised (NaN only if all four are NaN)."""
-        fx = (np.asarray(x, np.float64) + self.origin[0]) / self.cell - 0.5 - float(self.col0)
-        fy = (np.asarray(y, np.float64) + self.origin[1]) / self.cell - 0.5 - float(self.row0)
-        return bilinear(grid, fx, fy, skip_nan=True)
+        return _sample(grid, x, y, 1.0, self.origin[0], float(self.col0), 1.0, self.origin[1], float(self.row0),
+                       self.cell, True)
+
+
+@numba.njit(cache=True, nogil=True)
+def _bin(x, y, ox, oy, cell, pad):
+    """Global cells floor((x + ox) / cell) of each point, in one pass: column, row and flat index
+    in the points' bounding box of cells plus ``pad``, its first column and row, its shape."""
+    n = x.shape[0]
+    col = np.empty(n, np.int64)
+    row = np.empty(n, np.int64)
+    for i in range(n):
+        col[i] = np.int64(math.floor((x[i] + ox) / cell))
+        row[i] = np.int64(math.floor((y[i] + oy) / cell))
+    c0 = col.min() - pad
+    r0 = row.min() - pad
+    nc = col.max() - c0 + 1 + pad
+    nr = row.max() - r0 + 1 + pad
+    flat = np.empty(n, np.int64)
+    for i in range(n):
+        col[i] -= c0
+        row[i] -= r0
+        flat[i] = row[i] * nc + col[i]
+    return col, row, flat, c0, r0, nr, nc
 
 
 @numba.njit(cache=True, nogil=True)
@@ -202,33 +219,33 @@ def _counting_sort(flat, ncell):
 
 # -- the bilinear sampler -----------------------------------------------------------
 
-def bilinear(grid: np.ndarray, fx, fy, *, skip_nan: bool = False) -> np.ndarray:
-    """Bilinear interpolation of ``grid`` (values at cell centres) at fractional cell positions:
-    ``fx`` columns and ``fy`` rows from the centre of cell (0, 0). Beyond the outer centres the
-    edge values are held (``scipy.ndimage.map_coordinates(..., order=1, mode="nearest")``).
-    A NaN among the four cells gives NaN, or with ``skip_nan`` is left out and the other
-    weights renormalised (NaN only when all four are)."""
+def sample_bilinear(win: RasterWindow, grid: np.ndarray, x, y) -> np.ndarray:
+    """Bilinear interpolation of a raster of ``win`` (values at cell centres) at local points.
+    Beyond the outer centres the edge values are held (``scipy.ndimage.map_coordinates(...,
+    order=1, mode="nearest")``); a NaN among the four cells around a point gives NaN."""
+    return _sample(grid, x, y, 1.0, -float(win.x0), 0.0, -1.0, float(win.y1), 0.0, float(win.cell), False)
+
+
+def _sample(grid, x, y, sx, px, qx, sy, py, qy, cell, skip_nan):
+    """The one bilinear kernel, at column ``(sx·x + px) / cell − 0.5 − qx`` and row
+    ``(sy·y + py) / cell − 0.5 − qy`` of ``grid`` (positions from the centre of cell (0, 0));
+    with ``skip_nan`` NaN cells are left out and the other weights renormalised."""
     g = np.ascontiguousarray(grid, dtype=np.float64)
     if g.ndim != 2 or g.size == 0:
         raise ValueError(f"bilinear sampling needs a non-empty 2-D raster, not shape {g.shape}")
-    return _bilinear(g, np.asarray(fx, np.float64), np.asarray(fy, np.float64), bool(skip_nan))
-
-
-def sample_bilinear(win: RasterWindow, grid: np.ndarray, x, y) -> np.ndarray:
-    """Bilinear interpolation of a raster of ``win`` at local points; a NaN among the four cells
-    around a point gives NaN."""
-    fx = (np.asarray(x, np.float64) - float(win.x0)) / float(win.cell) - 0.5
-    fy = (float(win.y1) - np.asarray(y, np.float64)) / float(win.cell) - 0.5
-    return bilinear(grid, fx, fy)
+    return _bilinear(g, np.asarray(x, np.float64), np.asarray(y, np.float64), float(sx), float(px), float(qx),
+                     float(sy), float(py), float(qy), float(cell), bool(skip_nan))
 
 
 @numba.njit(cache=True, nogil=True)
-def _bilinear(g, fx, fy, skip_nan):
+def _bilinear(g, x, y, sx, px, qx, sy, py, qy, cell, skip_nan):
     h, w = g.shape
-    out = np.empty(fx.shape[0])
-    for i in range(fx.shape[0]):
-        cx = fx[i]
-        cy = fy[i]
+    out = np.empty(x.shape[0])
+    for i in range(x.shape[0]):
+        # from absolute coordinates (the same in every chunk); sx·x is exact for sx = ±1, and
+        # −y + y1 equals y1 − y, so these are the bits of the two samplers this one replaced
+        cx = (sx * x[i] + px) / cell - 0.5 - qx
+        cy = (sy * y[i] + py) / cell - 0.5 - qy
         if not (math.isfinite(cx) and math.isfinite(cy)):
             out[i] = np.nan
             continue
