@@ -256,9 +256,15 @@ class Plan:
 
 def catalog_extent(catalog: Catalog, crs: str, exclude=()) -> tuple[float, float, float, float]:
     """Bounding box, in ``crs``, of every usable file of the catalogue (but those of ids ``exclude``)."""
+    why = dict(exclude) if isinstance(exclude, dict) else {}
     exclude = set(exclude)
     records = [r for r in catalog.files("ok") if r.id not in exclude]
     if not records:
+        if exclude:
+            first = next(iter(why.values()), "")
+            raise CatalogError(f"every usable file of {catalog.path} ({len(exclude)}) lies far outside the area "
+                               f"of use of {crs}" + (f" ({first})" if first else "") + "; choose the mosaic CRS "
+                               f"(--crs, crs = ...) or check the files' CRS tags")
         raise CatalogError(f"catalogue {catalog.path} holds no usable file")
     boxes = file_boxes_in(records, crs)
     boxes = boxes[np.isfinite(boxes).all(axis=1)]

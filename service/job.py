@@ -186,12 +186,19 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     except CatalogError as exc:
         raise SpecError([("catalog", str(exc))]) from None
     try:
+        if spec.area is None and spec.mode != "incremental":
+            from .preflight import check_data_extent
+
+            # files far apart (a stray file in another CRS, or one tagged with a wrong CRS), a mostly
+            # empty area: refused before any work, listing the groups and how to pick one
+            check_data_extent(catalog, spec, grid)
         from pointmill.catalog.crs import misplaced_files
 
-        # files whose footprint lies far outside the mosaic CRS's area of use (a wrong CRS tag) are
-        # left out of the extent and the plan, and reported (lost_files)
+        # files whose footprint lies far outside the mosaic CRS's area of use are left out of the
+        # extent and the plan, and reported (lost_files); those only a ballpark operation would bring
+        # into the mosaic CRS are refused, naming them and their own CRS
         misplaced = misplaced_files(catalog, spec.crs)
-        if misplaced:  # a correct tag and a wrong mosaic CRS (no datum shift known): refused, not set aside
+        if misplaced:
             from .preflight import check_transforms
 
             far = [catalog.get(i) for i in sorted(misplaced)]
@@ -199,10 +206,6 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
             check_transforms({src: plan_transform(src, far_wkt, grid_dir=spec.grid_dir, cell=spec.cell,
                                                   helmert=spec.helmert_for(src))
                               for src in {r.effective_crs for r in far}}, far, spec.crs)
-        if spec.area is None and spec.mode != "incremental":
-            from .preflight import check_data_extent
-
-            check_data_extent(catalog, spec, grid, misplaced)  # files far apart, a mostly empty area: refused
         try:
             bbox, geom = _area_bbox_and_tiles(spec, catalog, grid, misplaced)
         except CatalogError:

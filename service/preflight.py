@@ -140,14 +140,13 @@ def _label(crs: str) -> str:
         return str(crs)
 
 
-def check_data_extent(catalog, spec, grid, misplaced=()) -> None:
+def check_data_extent(catalog, spec, grid) -> None:
     """Refuse (SpecError naming ``area``) a job whose area, taken from the data, would hold files far
-    apart or be mostly empty; the message lists the groups of files and how to pick one. Files in
-    ``misplaced`` (ids set aside for lying outside the CRS's area of use) do not count."""
+    apart or be mostly empty; the message lists the groups of files and how to pick one."""
     from pointmill.catalog.grid import MosaicLayout
     from pointmill.catalog.plan import file_boxes_in
 
-    records = [r for r in catalog.files("ok") if r.id not in misplaced]
+    records = list(catalog.files("ok"))
     if len(records) < 2:
         return
     boxes = file_boxes_in(records, spec.crs)

@@ -75,7 +75,7 @@ def _check_catalog(cat, spec: JobSpec, limits) -> None:
         if limits is not None:
             from pointmill.catalog.crs import misplaced_files
 
-            try:
+            try:  # files set aside at planning (lost_files) are not part of the extent
                 bbox = catalog_extent(cat, spec.crs, misplaced_files(cat, spec.crs))
             except CatalogError as exc:
                 raise SpecError([("catalog", str(exc))]) from None

@@ -219,19 +219,26 @@ def test_x_1e12_with_a_consistent_header(service, corpus, reference):
 
     rec = check_quarantined(service, corpus, reference, "x_1e12", rewritten(corpus, shift),
                             "x reaches 1e+12, farther from the origin than any place on Earth")
-    # planned from the other eight: no 7 TiB layout, no stub mosaic, a layout of 3 x 3 tiles
-    assert rec.report["extras"]["layout"]["shape"] == [300, 300]
+    # planned from the other eight: no 7 TiB layout, no stub mosaic, the clean run's layout (3 x 3
+    # tiles of data, and the row and column east and north of them for the points lying exactly on
+    # the data's east and north edges)
+    assert rec.report["extras"]["layout"]["shape"] == reference["layout"]["shape"] == [400, 400]
 
 
 def test_truncated_laz_inside_good_tiles(service, corpus, reference):
     data = centre_bytes(corpus)
     rec = check_quarantined(service, corpus, reference, "truncated", data[: len(data) * 6 // 10],
                             "corrupt or truncated LAZ: chunk table offset")
-    # every chunk is computed, none failed: the 80,000 good cells around it, and its own tile (no
-    # point of its own now: "empty", its DTM filled from the neighbours' ground)
-    assert (rec.report["done"], rec.report["empty"], rec.report["failed"]) == (8, 1, 0)
-    dtm = arrays(rec.output)["dtm"]
-    assert np.isfinite(dtm).sum() == 90_000
+    # every chunk is computed, none failed: the good tiles around it, the edge row and column, and its
+    # own tile (no point of its own now, but its DTM filled from the neighbours' ground: not "empty")
+    assert (rec.report["done"], rec.report["empty"], rec.report["failed"]) == (16, 0, 0)
+    # the centre tile's DTM: interpolated from the neighbours' ground where the TIN's triangles are
+    # at most max_gap (50 m) across, filled within max_fill (10 m), NaN beyond; equal to the run
+    # of the other eight files (check_quarantined compared the mosaics)
+    a = arrays(rec.output)
+    centre = (slice(200, 300), slice(100, 200))
+    assert 0 < np.isfinite(a["dtm"][centre]).sum() < 10_000
+    assert set(np.unique(a["dtm_filled"][centre])) <= {0, 1, 255}
 
 
 def test_plausible_but_wrong_projected_crs(service, corpus, reference):
@@ -245,15 +252,22 @@ def test_plausible_but_wrong_projected_crs(service, corpus, reference):
         las.header.vlrs.append(WktCoordinateSystemVlr(CRS.from_epsg(32631).to_wkt("WKT1_GDAL")))
         return las
 
-    rec, status = run_case(service, make_case(corpus, "wrong_crs", drop=(CENTRE,),
-                                              add={CENTRE: rewritten(corpus, retag)}))
+    from pointmill.service.spec import SpecError
+
+    folder = make_case(corpus, "wrong_crs", drop=(CENTRE,), add={CENTRE: rewritten(corpus, retag)})
+    # over the whole catalogue: refused before any work, the two groups listed, the stray file named
+    # with its own CRS, and no mosaic left behind
+    with pytest.raises(SpecError) as err:
+        run_case(service, folder)
+    msg = str(err.value)
+    assert "area: the catalogue's usable files lie in 2 groups far apart" in msg
+    assert "1,455.0 km in EPSG:2154" in msg and f"1 file ({CENTRE})" in msg
+    assert "(or in its own CRS: --crs EPSG:32631)" in msg
+    assert not (folder.parent / "m.zarr").exists()
+    # the area the message offers for the Lambert-93 group: the eight files, nothing from the stray
+    rec, status = run_case(service, folder, area=[770000.0, 6277000.0, 770400.0, 6277400.0])
     assert status[CENTRE] == ("ok", None)  # its own tag is plausible
-    assert rec.state.value == "succeeded_with_warnings"
-    (lost,) = rec.report["lost_files"]
-    assert (Path(lost["path"]).name, lost["stage"]) == (CENTRE, "plan") and lost["points"] > 30_000
-    assert "far outside the area of use of the mosaic CRS EPSG:2154" in lost["reason"]
-    assert "lat 56.56" in lost["reason"]
-    # the mosaic is 300 m x 300 m, not 208 km x 1,455 km
+    assert rec.state.value == "succeeded" and rec.report["lost_files"] == []
     assert rec.report["extras"]["layout"] == reference["layout"]
     assert_same_mosaic(rec.output, reference["without"])
 
@@ -301,7 +315,9 @@ def test_existing_ground_on_unclassified_data_leaves_no_flag_over_nodata(service
     No input point was lost, so the state stays 'succeeded'."""
     rec, _ = run_case(service, make_case(corpus, "existing_unclassified"), ground={"method": "existing"})
     assert rec.state.value == "succeeded"
-    assert len(rec.report["warnings"]) == 9
+    # the nine tiles of the files, and the 4 of the 7 edge tiles that hold points lying exactly on the
+    # data's east or north edge
+    assert len(rec.report["warnings"]) == 13
     assert all("no ground point in the chunk (ground method 'existing')" in w["message"] for w in rec.report["warnings"])
     got, ref = arrays(rec.output), arrays(reference["all"])
     assert np.isnan(got["dtm"]).all() and np.isnan(got["chm"]).all()
@@ -391,19 +407,27 @@ def test_disk_full_during_writes_leaves_whole_tiles_or_none_then_resumes(service
     assert rec.state.value in ("partial", "failed"), rec.state
     assert rec.report["failed"] >= 1 and "No space left on device" in rec.report["failures"][0]["error"]
     got, ref = tiles_of(arrays(tmpfs / "m.zarr")), tiles_of(arrays(reference["all"]))
+    t0, t1 = reference["layout"]["tiles"][0], reference["layout"]["tiles"][3]  # west column, north row
+    failed = {(t1 - int(f["key"].split("_")[2]), int(f["key"].split("_")[1]) - t0) for f in rec.report["failures"]}
+    assert len(failed) == rec.report["failed"]
     whole = empty = 0
     for t, layers in got.items():
         same = [np.array_equal(layers[k], ref[t][k], equal_nan=True) for k in layers]
         blank = [(layers[k] == 255).all() if k == "dtm_filled" else np.isnan(layers[k]).all() for k in layers]
-        assert all(same) or all(blank), (t, same, blank)
+        # whole, or nodata in every layer (failed, or never started once the job gave up); a failed
+        # tile may be whole when its layers were written but recording it as done ran out of room
+        assert all(same) or all(blank), (t, t in failed, same, blank)
+        assert not (t in failed and not all(blank)) or all(same)
         whole += all(same)
         empty += all(blank)
-    assert whole >= 1 and empty >= 1 and whole + empty == 9
-    assert empty == rec.report["failed"]
+    assert whole >= 1 and empty >= 1 and whole + empty == len(ref) == 16
+    recorded = rec.report["done"] + rec.report["empty"]
     subprocess.run(["mount", "-o", "remount,size=64m", str(tmpfs)], check=True)
     rec = run_to_end({**spec, "mode": "resume"})
     assert rec.state.value == "succeeded", rec.error
-    assert rec.report["skipped"] == whole  # the whole tiles were kept
+    # tiles recorded as done were kept (a tile whose record in the mosaic could not be written for
+    # want of room is recomputed: skipped may be less than recorded)
+    assert 1 <= rec.report["skipped"] <= recorded <= whole
     assert_same_mosaic(tmpfs / "m.zarr", reference["all"])
 
 
