@@ -219,24 +219,22 @@ def test_x_1e12_with_a_consistent_header(service, corpus, reference):
 
     rec = check_quarantined(service, corpus, reference, "x_1e12", rewritten(corpus, shift),
                             "x reaches 1e+12, farther from the origin than any place on Earth")
-    # planned from the other eight: no 7 TiB layout, no stub mosaic, the clean run's layout (3 x 3
-    # tiles of data, and the row and column east and north of them for the points lying exactly on
-    # the data's east and north edges)
-    assert rec.report["extras"]["layout"]["shape"] == reference["layout"]["shape"] == [400, 400]
+    # planned from the other eight: no 7 TiB layout, no stub mosaic, a layout of 3 x 3 tiles
+    assert rec.report["extras"]["layout"]["shape"] == reference["layout"]["shape"] == [300, 300]
 
 
 def test_truncated_laz_inside_good_tiles(service, corpus, reference):
     data = centre_bytes(corpus)
     rec = check_quarantined(service, corpus, reference, "truncated", data[: len(data) * 6 // 10],
                             "corrupt or truncated LAZ: chunk table offset")
-    # every chunk is computed, none failed: the good tiles around it, the edge row and column, and its
-    # own tile (no point of its own now, but its DTM filled from the neighbours' ground: not "empty")
-    assert (rec.report["done"], rec.report["empty"], rec.report["failed"]) == (16, 0, 0)
+    # every chunk is computed, none failed: the eight good tiles around it, and its own tile (no point
+    # of its own now, but its DTM filled from the neighbours' ground: not "empty")
+    assert (rec.report["done"], rec.report["empty"], rec.report["failed"]) == (9, 0, 0)
     # the centre tile's DTM: interpolated from the neighbours' ground where the TIN's triangles are
     # at most max_gap (50 m) across, filled within max_fill (10 m), NaN beyond; equal to the run
     # of the other eight files (check_quarantined compared the mosaics)
     a = arrays(rec.output)
-    centre = (slice(200, 300), slice(100, 200))
+    centre = (slice(100, 200), slice(100, 200))
     assert 0 < np.isfinite(a["dtm"][centre]).sum() < 10_000
     assert set(np.unique(a["dtm_filled"][centre])) <= {0, 1, 255}
 
@@ -265,7 +263,7 @@ def test_plausible_but_wrong_projected_crs(service, corpus, reference):
     assert "(or in its own CRS: --crs EPSG:32631)" in msg
     assert not (folder.parent / "m.zarr").exists()
     # the area the message offers for the Lambert-93 group: the eight files, nothing from the stray
-    rec, status = run_case(service, folder, area=[770000.0, 6277000.0, 770400.0, 6277400.0])
+    rec, status = run_case(service, folder, area=[770000.0, 6277000.0, 770300.0, 6277300.0])
     assert status[CENTRE] == ("ok", None)  # its own tag is plausible
     assert rec.state.value == "succeeded" and rec.report["lost_files"] == []
     assert rec.report["extras"]["layout"] == reference["layout"]
@@ -315,9 +313,7 @@ def test_existing_ground_on_unclassified_data_leaves_no_flag_over_nodata(service
     No input point was lost, so the state stays 'succeeded'."""
     rec, _ = run_case(service, make_case(corpus, "existing_unclassified"), ground={"method": "existing"})
     assert rec.state.value == "succeeded"
-    # the nine tiles of the files, and the 4 of the 7 edge tiles that hold points lying exactly on the
-    # data's east or north edge
-    assert len(rec.report["warnings"]) == 13
+    assert len(rec.report["warnings"]) == 9
     assert all("no ground point in the chunk (ground method 'existing')" in w["message"] for w in rec.report["warnings"])
     got, ref = arrays(rec.output), arrays(reference["all"])
     assert np.isnan(got["dtm"]).all() and np.isnan(got["chm"]).all()
@@ -420,7 +416,7 @@ def test_disk_full_during_writes_leaves_whole_tiles_or_none_then_resumes(service
         assert not (t in failed and not all(blank)) or all(same)
         whole += all(same)
         empty += all(blank)
-    assert whole >= 1 and empty >= 1 and whole + empty == len(ref) == 16
+    assert whole >= 1 and empty >= 1 and whole + empty == len(ref) == 9
     recorded = rec.report["done"] + rec.report["empty"]
     subprocess.run(["mount", "-o", "remount,size=64m", str(tmpfs)], check=True)
     rec = run_to_end({**spec, "mode": "resume"})

@@ -98,10 +98,9 @@ def test_1_assume_crs_on_the_retry_applies_and_other_inputs_are_not_part_of_the_
             f"another --out)") in err
     rc, stdout, err = run_cli(capsys, "run", "--input", root / "east", "--out", mix, "--tile", 100, "--scheduler",
                               scheduler, "--quiet", "--restart")
-    # the east column, and the column east of it for the points lying exactly on the data's east edge
-    assert rc == 0 and "state: succeeded; 4/4 chunks: 4 computed, 0 failed" in stdout, err
+    assert rc == 0 and "state: succeeded; 2/2 chunks: 2 computed, 0 failed" in stdout, err
     layout = zarr.open_group(str(mix), mode="r").attrs["pointmill:layout"]
-    assert layout["tiles"][0] == 5001 and layout["tiles"][2] == 5002  # the east column only (and its edge)
+    assert layout["tiles"][0] == layout["tiles"][2] == 5001  # the east column only
     # item 7: the summary's point counts agree with the files' headers, and its rate is a rate
     in_files = sum(laspy.open(str(p)).header.point_count for p in paths if "_5001_" in p.name)
     used = int(re.search(r"; ([\d,]+) points in ", stdout).group(1).replace(",", ""))
@@ -214,7 +213,7 @@ def test_3_ctrl_c_stops_in_one_line_and_the_same_command_resumes(city, tmp_path)
     assert rc == 130, err
     line = err.strip().splitlines()[-1]
     n = int(re.search(r"^job: (\d+) chunks of 50 m tiles", err, re.M).group(1))
-    assert n == 20  # 4 x 4 tiles of data, and the column east of them for the points on the data's east edge
+    assert n == 16  # 4 x 4 tiles of data
     m = re.fullmatch(rf"pointmill: interrupted: (\d+) of {n} chunks done and kept in {re.escape(str(out))}; run the "
                      r"same command again to resume", line)
     assert m and 1 <= int(m.group(1)) < n, err
@@ -227,7 +226,7 @@ def test_3_ctrl_c_stops_in_one_line_and_the_same_command_resumes(city, tmp_path)
     done = int(m.group(1))
     assert f"state: succeeded; {n}/{n} chunks: {n - done} computed, {done} already done (skipped), 0 failed" in again.stdout
     dsm = np.asarray(zarr.open_group(str(out), mode="r")["dsm"][:])
-    assert np.isfinite(dsm[:, :200]).mean() > 0.99  # the 200 m x 200 m of data (the edge column: its edge points)
+    assert np.isfinite(dsm).mean() > 0.99
     once_more = subprocess.run(cmd + ["--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
     assert once_more.returncode == 0 and (f"state: succeeded; all {n} chunks were already done from the same inputs: "
                                           "nothing to compute (--restart recomputes everything)") in once_more.stdout

@@ -1183,7 +1183,10 @@ def write_tiles(scene: Scene, pts: dict[str, np.ndarray], out_dir, tile: float =
     tile's south-west corner floored to 1 m (in the tile's CRS), z offset 0; scales
     ``scale``. ``transform(crs, x, y, z) -> (x, y, z)``, when given, replaces that default
     for tiles whose CRS is not the scene's: e.g. to write heights in the file's own vertical
-    datum with exactly the operation a reader will invert. Returns the paths, sorted by (tj, ti).
+    datum with exactly the operation a reader will invert. A coordinate that would round onto a
+    tile's east or north edge is written one scale step inside it, so that each file of the
+    scene's CRS holds its half-open tile, as national tile deliveries do. Returns the paths,
+    sorted by (tj, ti).
     """
     import laspy
     import pyproj
@@ -1238,8 +1241,13 @@ def write_tiles(scene: Scene, pts: dict[str, np.ndarray], out_dir, tile: float =
             off = (math.floor(float(px.min())), math.floor(float(py.min())))
         hdr = _header(crs, (off[0], off[1], 0.0), scale)
         rec = laspy.ScaleAwarePointRecord.zeros(len(sel), header=hdr)
-        rec["X"] = np.round((px - off[0]) / scale).astype(np.int32)
-        rec["Y"] = np.round((py - off[1]) / scale).astype(np.int32)
+        X = np.round((px - off[0]) / scale).astype(np.int64)
+        Y = np.round((py - off[1]) / scale).astype(np.int64)
+        if crs is scene_crs:  # the file holds its tile's half-open square: nothing rounds onto its east/north edge
+            np.minimum(X, math.ceil(((a + 1) * tile - off[0]) / scale - 1e-9) - 1, out=X)
+            np.minimum(Y, math.ceil(((bj + 1) * tile - off[1]) / scale - 1e-9) - 1, out=Y)
+        rec["X"] = X.astype(np.int32)
+        rec["Y"] = Y.astype(np.int32)
         rec["Z"] = np.round(pz / scale).astype(np.int32)
         rec["intensity"] = pts["intensity"][sel]
         rec["return_number"] = pts["return_number"][sel]
