@@ -331,8 +331,10 @@ def test_write_tiles_round_trip_truth_classes(tmp_path, flat, flat_pts):
         assert np.allclose(las.header.scales, 0.001)
         sel = (np.floor(p["x"] / 100) == ti) & (np.floor(p["y"] / 100) == tj)
         assert len(las.points) == sel.sum()
-        for k in ("x", "y", "z"):
-            assert np.abs(np.asarray(las[k]) - p[k][sel]).max() <= 0.0005 + 1e-9
+        for k in ("x", "y", "z"):  # rounded to the scale; x, y within the tile's half-open square
+            tol = 0.0005 if k == "z" else 0.001  # a value that would round onto the east/north edge: one step in
+            assert np.abs(np.asarray(las[k]) - p[k][sel]).max() <= tol + 1e-9
+        assert np.asarray(las.x).max() < (ti + 1) * 100.0 and np.asarray(las.y).max() < (tj + 1) * 100.0
         for k in ("classification", "return_number", "number_of_returns", "intensity", "point_source_id"):
             assert np.array_equal(np.asarray(las[k]), p[k][sel]), k
         assert np.array_equal(np.asarray(las.gps_time), p["gps_time"][sel])
@@ -363,7 +365,8 @@ def test_write_tiles_raw_and_mixed_crs(tmp_path, flat, flat_pts):
             tol = 0.001
         else:
             assert crs.to_epsg() == 25832
-            tol = 0.0005 + 1e-9
+            tol = 0.001 + 1e-9  # half a step, or one step in from the tile's east/north edge
+            assert x.max() < (ti + 1) * 100.0 and y.max() < (tj + 1) * 100.0
         assert np.abs(x - p["x"][sel]).max() <= tol and np.abs(y - p["y"][sel]).max() <= tol
         assert np.abs(np.asarray(las.z) - p["z"][sel]).max() <= 0.0005 + 1e-9
         seen.add(crs.to_epsg())
