@@ -1,6 +1,7 @@
 """The distribution installs one top-level package, ``pointmill``, and nothing else."""
 from __future__ import annotations
 
+import shutil
 import subprocess
 import sys
 import zipfile
@@ -14,7 +15,10 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.slow
 @pytest.mark.cluster
 def test_wheel_installs_only_the_pointmill_namespace(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(ROOT)],
+    # from a clean copy: an in-tree build reuses build/lib, which may hold packages pyproject no longer lists
+    src = tmp_path / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(".git", "build", "*.egg-info", "__pycache__"))
+    r = subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "-q", "-w", str(tmp_path), str(src)],
                        capture_output=True, text=True, timeout=600)
     if r.returncode != 0 and ("Could not find a version" in r.stderr or "No matching distribution" in r.stderr):
         pytest.skip(f"cannot fetch the build backend: {r.stderr.strip().splitlines()[-1]}")
@@ -23,8 +27,12 @@ def test_wheel_installs_only_the_pointmill_namespace(tmp_path):
     names = zipfile.ZipFile(wheel).namelist()
     tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith((".dist-info", ".data"))}
     assert tops == {"pointmill"}, tops
-    for sub in ("catalog", "workers", "service", "testing", "workers/ground"):
-        assert f"pointmill/{sub}/__init__.py" in names, sub
+    # every package of the source tree is in the wheel (pyproject lists them one by one)
+    inits = {f"pointmill/{i.relative_to(ROOT / 'pointmill').as_posix()}" for i in (ROOT / "pointmill").rglob("__init__.py")}
+    for top in ("catalog", "workers", "service"):
+        inits |= {f"pointmill/{i.relative_to(ROOT).as_posix()}" for i in (ROOT / top).rglob("__init__.py")}
+    assert {"pointmill/workers/stages/__init__.py", "pointmill/workers/noise/__init__.py"} <= inits
+    assert inits <= set(names), sorted(inits - set(names))
     # the map viewer's page and the vendored JavaScript, with its licences, are package data
     from pointmill.service.viewer import vendored_files
 
