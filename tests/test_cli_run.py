@@ -36,12 +36,12 @@ def test_run_inputs_on_local_cluster_equals_serial_run(tiles, capsys):
     spec = JobSpec.parse({**g.attrs["pointmill:spec"], "output": str(root / "serial.zarr")})
     run_serial(spec)
     s = zarr.open_group(str(root / "serial.zarr"), mode="r")
-    # the data's extent is closed: the points on its east and north edges (x or y = 500200,
-    # after the files' 0.01 m rounding) fall in an extra row and column of tiles
-    assert list(g.attrs["pointmill:layout"]["tiles"]) == [5000, 57000, 5002, 57002]
+    # the data's extent is closed, but the files keep the scene half-open (no point rounded onto its
+    # east or north edge, x or y = 500200): the 2 x 2 tiles of the scene, no extra row or column
+    assert list(g.attrs["pointmill:layout"]["tiles"]) == [5000, 57000, 5001, 57001]
     for name in ("dsm", "dtm", "chm"):
         a, b = np.asarray(g[name][:]), np.asarray(s[name][:])
-        assert np.isfinite(a[100:, :200]).mean() > 0.99
+        assert a.shape == (200, 200) and np.isfinite(a).mean() > 0.99
         np.testing.assert_array_equal(a, b)
     # xarray + rioxarray see coordinates and the CRS
     import rioxarray  # noqa: F401
@@ -49,7 +49,7 @@ def test_run_inputs_on_local_cluster_equals_serial_run(tiles, capsys):
 
     ds = xr.open_zarr(str(out))
     assert ds.rio.crs.to_epsg() == 25832
-    assert float(ds.x[0]) == 500000.5 and float(ds.y[0]) == 5700299.5
+    assert float(ds.x[0]) == 500000.5 and float(ds.y[0]) == 5700199.5
     assert ds.dtm.rio.transform().a == 1.0
 
 

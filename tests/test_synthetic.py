@@ -331,8 +331,10 @@ def test_write_tiles_round_trip_truth_classes(tmp_path, flat, flat_pts):
         assert np.allclose(las.header.scales, 0.001)
         sel = (np.floor(p["x"] / 100) == ti) & (np.floor(p["y"] / 100) == tj)
         assert len(las.points) == sel.sum()
-        for k in ("x", "y", "z"):
-            assert np.abs(np.asarray(las[k]) - p[k][sel]).max() <= 0.0005 + 1e-9
+        for k, edge in (("x", flat.bounds[2]), ("y", flat.bounds[3]), ("z", math.inf)):
+            err = np.abs(np.asarray(las[k]) - p[k][sel])
+            on_edge = p[k][sel] >= edge - 0.0005  # rounded onto the scene's edge: written 1 mm inside it
+            assert err[~on_edge].max() <= 0.0005 + 1e-9 and (err[on_edge] <= 0.0015 + 1e-9).all(), k
         for k in ("classification", "return_number", "number_of_returns", "intensity", "point_source_id"):
             assert np.array_equal(np.asarray(las[k]), p[k][sel]), k
         assert np.array_equal(np.asarray(las.gps_time), p["gps_time"][sel])
@@ -363,8 +365,9 @@ def test_write_tiles_raw_and_mixed_crs(tmp_path, flat, flat_pts):
             tol = 0.001
         else:
             assert crs.to_epsg() == 25832
-            tol = 0.0005 + 1e-9
-        assert np.abs(x - p["x"][sel]).max() <= tol and np.abs(y - p["y"][sel]).max() <= tol
+            tol = np.where((p["x"][sel] >= flat.bounds[2] - 0.0005) | (p["y"][sel] >= flat.bounds[3] - 0.0005),
+                           0.0015, 0.0005) + 1e-9  # rounded onto the scene's edge: written 1 mm inside it
+        assert (np.abs(x - p["x"][sel]) <= tol).all() and (np.abs(y - p["y"][sel]) <= tol).all()
         assert np.abs(np.asarray(las.z) - p["z"][sel]).max() <= 0.0005 + 1e-9
         seen.add(crs.to_epsg())
     assert seen == {25832, 25833}
@@ -466,3 +469,17 @@ def test_voids_have_no_returns():
     frac = r["void"].mean()
     assert frac > 0.005
     assert abs(len(p["x"][p["return_number"] == 1]) / (s.area * 8.0) - (1 - frac)) < 0.01
+
+
+def test_write_tiles_keeps_points_rounded_onto_the_scene_edge_inside_it(tmp_path, flat, flat_pts):
+    """A point sampled within 0.5 mm of the scene's east or north edge would round onto it, and a
+    data extent is closed: it would add a row or a column of tiles to every job over the scene."""
+    x0, y0, x1, y1 = flat.bounds
+    p = {k: v[:3].copy() for k, v in flat_pts.items()}
+    p["x"][:] = [x1 - 0.0002, x0 + 10.0, x1 - 0.0007]
+    p["y"][:] = [y0 + 10.0, y1 - 0.0004, y1 - 0.0002]
+    (path,) = write_tiles(flat, p, tmp_path, tile=x1 - x0)
+    las = laspy.read(str(path))
+    assert list(las.x) == pytest.approx([x1 - 0.001, x0 + 10.0, x1 - 0.001], abs=1e-9)
+    assert list(las.y) == pytest.approx([y0 + 10.0, y1 - 0.001, y1 - 0.001], abs=1e-9)
+    assert tuple(las.header.maxs[:2]) == pytest.approx((x1 - 0.001, y1 - 0.001), abs=1e-9)

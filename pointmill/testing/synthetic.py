@@ -1181,9 +1181,11 @@ def write_tiles(scene: Scene, pts: dict[str, np.ndarray], out_dir, tile: float =
     writes class 1 for every point (a raw cloud; outliers not flagged), ``"truth"`` the
     truth classes, ``"ground"`` class 2 for truth ground and 1 for the rest. Offsets are the
     tile's south-west corner floored to 1 m (in the tile's CRS), z offset 0; scales
-    ``scale``. ``transform(crs, x, y, z) -> (x, y, z)``, when given, replaces that default
-    for tiles whose CRS is not the scene's: e.g. to write heights in the file's own vertical
-    datum with exactly the operation a reader will invert. Returns the paths, sorted by (tj, ti).
+    ``scale``; a point that rounding would put exactly on the scene's east or north edge is
+    written one unit inside it (the scene, like a tile, is half-open). ``transform(crs, x, y,
+    z) -> (x, y, z)``, when given, replaces that default for tiles whose CRS is not the scene's:
+    e.g. to write heights in the file's own vertical datum with exactly the operation a reader
+    will invert. Returns the paths, sorted by (tj, ti).
     """
     import laspy
     import pyproj
@@ -1238,8 +1240,12 @@ def write_tiles(scene: Scene, pts: dict[str, np.ndarray], out_dir, tile: float =
             off = (math.floor(float(px.min())), math.floor(float(py.min())))
         hdr = _header(crs, (off[0], off[1], 0.0), scale)
         rec = laspy.ScaleAwarePointRecord.zeros(len(sel), header=hdr)
-        rec["X"] = np.round((px - off[0]) / scale).astype(np.int32)
-        rec["Y"] = np.round((py - off[1]) / scale).astype(np.int32)
+        X = np.round((px - off[0]) / scale).astype(np.int32)
+        Y = np.round((py - off[1]) / scale).astype(np.int32)
+        if crs is scene_crs:  # a point sampled within the scene's half-open extent stays inside it once rounded
+            ex, ey = (int(round((scene.bounds[k] - off[k - 2]) / scale)) for k in (2, 3))
+            X, Y = np.where(X == ex, ex - 1, X), np.where(Y == ey, ey - 1, Y)
+        rec["X"], rec["Y"] = X, Y
         rec["Z"] = np.round(pz / scale).astype(np.int32)
         rec["intensity"] = pts["intensity"][sel]
         rec["return_number"] = pts["return_number"][sel]
