@@ -322,6 +322,27 @@ def test_4_the_readme_service_quick_start_works_as_printed(tmp_path, scheduler):
     assert sorted(p.name for p in (ROOT / "deploy").iterdir()) == deploy_before
 
 
+@pytest.mark.slow
+def test_4_the_demo_city_plans_the_readme_s_2_by_2_grid(tmp_path, capsys):
+    """The README's quick start prints a 2 × 2 grid of 400 m tiles for the 800 m city. A data extent is
+    closed (it holds the points on its east and north edges), so a point that the files' 1 mm rounding
+    put exactly on the city's edge added a row and a column of nearly empty tiles (3 × 3)."""
+    import laspy
+
+    from pointmill.testing.synthetic import demo_city
+
+    scene, paths = demo_city(tmp_path / "tiles", seed=0, density=0.5)
+    maxs = np.max([laspy.open(str(p)).header.maxs[:2] for p in paths], axis=0)
+    assert list(maxs) == [scene.bounds[2] - 0.001, scene.bounds[3] - 0.001]  # up to the edge, not on it
+    assert main(["catalog", "scan", str(tmp_path / "tiles"), "--db", str(tmp_path / "city.sqlite")]) == 0
+    (tmp_path / "city.toml").write_text('catalog = "city.sqlite"\noutput = "city.zarr"\ncrs = "EPSG:25832"\n'
+                                        'tile = 400\ncell = 1\n')
+    capsys.readouterr()
+    rc, out, err = run_cli(capsys, "plan", tmp_path / "city.toml")
+    assert rc == 0 and "grid: 2 × 2 tiles, 800 × 800 cells, x 500000–500800, y 5700000–5700800" in err
+    assert len(out.strip().splitlines()) == 4 and "4 chunk(s)" in err
+
+
 # -- 5. user errors: one line, a traceback only with -v --------------------------------------------
 def test_5_user_errors_are_one_line_saying_what_to_do(city, tmp_path, capsys, monkeypatch):
     root, _ = city
@@ -486,11 +507,11 @@ def test_8_plan_shows_the_grid_crs_output_and_the_skipped_empty_tiles(far_apart,
                    f'area = [499500, 5699500, 500600, 5700400]\n')
     capsys.readouterr()
     rc, out, err = run_cli(capsys, "plan", job)
-    lines = out.splitlines()  # the tile with the file and its 8 neighbours, which its buffer reaches
-    assert rc == 0 and len(lines) == 9 and lines[0] == "t_4999_56999  1 file(s)  urban_5000_57000.laz"
-    assert (f"job: 9 chunks of 100 m tiles (buffer 59 m), cell 1 m, CRS EPSG:25832, products dsm,dtm,chm -> "
+    lines = out.splitlines()  # the tile with the file and the 24 around it that its 151 m buffer reaches
+    assert rc == 0 and len(lines) == 25 and lines[0] == "t_4998_56998  1 file(s)  urban_5000_57000.laz"
+    assert (f"job: 25 chunks of 100 m tiles (buffer 151 m), cell 1 m, CRS EPSG:25832, products dsm,dtm,chm -> "
             f"{tmp_path / 'o.zarr'}") in err
-    assert ("grid: 11 × 9 tiles, 1,100 × 900 cells, x 499500–500600, y 5699500–5700400; 90 tiles without data "
+    assert ("grid: 11 × 9 tiles, 1,100 × 900 cells, x 499500–500600, y 5699500–5700400; 74 tiles without data "
             "skipped") in err
 
 
@@ -530,7 +551,7 @@ def test_8_a_tile_without_points_of_its_own_but_filled_terrain_is_not_reported_e
     with Catalog(tmp_path / "c.sqlite") as cat:
         scan(cat, [tmp_path / "t"])
     spec = JobSpec.parse({"catalog": str(tmp_path / "c.sqlite"), "output": str(tmp_path / "o.zarr"),
-                          "crs": "EPSG:25832", "tile": 20.0, "cell": 1.0, "buffer": 10.0,
+                          "crs": "EPSG:25832", "tile": 20.0, "cell": 1.0, "buffer": 10.0, "allow_seams": True,
                           "area": [500000.0, 5700000.0, 500140.0, 5700100.0], "products": ["dtm"]})
     results = {r.key: r for r in run_serial(spec)}
     g = zarr.open_group(str(tmp_path / "o.zarr"), mode="r")
