@@ -159,6 +159,32 @@ def _same_crs(a: str, b: str) -> bool:
         return a == b
 
 
+def _ballpark_files(catalog, spec: JobSpec, file_ids) -> set[int]:
+    """Those of ``file_ids`` (files lying far outside the mosaic CRS's area of use) that reach the
+    mosaic CRS only by a ballpark operation: a file in a CRS of its own far away (a Réunion tile in a
+    Lambert-93 job), not a wrong CRS tag. They stay in the job, to be refused with the groups of files
+    far apart or by the ballpark check (:mod:`service.preflight`), rather than left out as lost."""
+    from pyproj import CRS
+
+    from pointmill.catalog.transform import plan_transform
+
+    ids = set(file_ids)
+    records = [r for r in catalog.files("ok") if r.id in ids and r.effective_crs]
+    dst = CRS.from_user_input(spec.crs)
+    ballpark = set()
+    for src in {r.effective_crs for r in records}:
+        try:
+            if CRS.from_user_input(src).equals(dst):
+                continue
+            tp = plan_transform(src, dst.to_wkt("WKT2_2019"), grid_dir=spec.grid_dir, cell=spec.cell,
+                                helmert=spec.helmert_for(src))
+        except Exception:  # noqa: BLE001 - no operation at all: the plan's own checks say so
+            continue
+        if "ballpark" in (tp.description or "").lower():
+            ballpark |= {r.id for r in records if r.effective_crs == src}
+    return ballpark
+
+
 def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tuple[int, int]] | None = None,
                 limits: Limits | None = None, check_files=None) -> PreparedJob:
     """Validate ``spec`` against its catalogue, its ``mode`` and ``limits`` (default: the library's,
@@ -191,6 +217,9 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         # files whose footprint lies far outside the mosaic CRS's area of use (a wrong CRS tag) are
         # left out of the extent and the plan, and reported (lost_files)
         misplaced = misplaced_files(catalog, spec.crs)
+        if misplaced:  # far away in a CRS of its own, with no datum shift to the mosaic CRS: refused, not lost
+            ballpark = _ballpark_files(catalog, spec, misplaced)
+            misplaced = {i: why for i, why in misplaced.items() if i not in ballpark}
         if spec.area is None and spec.mode != "incremental":
             from .preflight import check_data_extent
 
