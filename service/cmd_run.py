@@ -293,6 +293,8 @@ def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=No
                      stop=stop)
         if display is not None:
             display.close()
+        if getattr(client, "status", "running") != "running":
+            _quiet_close.set()  # the scheduler is gone (the report says so): closing the client is noise
         if spec.area is None:  # every point of the files lies in the mosaic
             report.extras.setdefault("points_in_files", sum(int(r.point_count or 0) for r in prepared.plan.records))
         if stop.is_set() and report.state.value == "running":
@@ -321,7 +323,8 @@ def print_report(report, out=None):
     if report.error:
         print(f"  {report.error}", file=out)
     in_files = report.extras.get("points_in_files")
-    if in_files and report.done and not report.skipped and not report.failed and in_files != report.points:
+    if (in_files and report.done and not report.skipped and not report.failed and report.complete == report.total
+            and in_files != report.points):  # a job that stopped early holds fewer points for that reason alone
         n = in_files - report.points
         print(f"  the input files hold {in_files:,} points; {n:,} {'is' if n == 1 else 'are'} not in the mosaic: "
               f"withheld or classed 7/18 by their file", file=out)

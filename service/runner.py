@@ -585,7 +585,10 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
         try:
             drv.run()
         except Exception as exc:  # the task stream or the cluster failed: the job fails, in-flight work stops
-            log.exception("job aborted")
+            if isinstance(exc, ClusterError):  # the scheduler went away: the message says it all (-v: traceback)
+                log.error("job aborted: %s", exc, exc_info=log.isEnabledFor(logging.INFO))
+            else:
+                log.exception("job aborted")
             if not machine.finished:
                 try:
                     drv.apply(machine.handle(Abort(clock(), f"{type(exc).__name__}: {exc}")))
