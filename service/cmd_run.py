@@ -214,7 +214,9 @@ def _quiet_worker_logs() -> None:
 
 
 def _silence_dask_logs() -> None:
-    for name in ("distributed", "tornado", "asyncio"):
+    # dask's logging config gives some children a level of their own (distributed.client: warning)
+    names = [n for n in list(logging.root.manager.loggerDict) if n.startswith(("distributed.", "tornado.", "asyncio."))]
+    for name in ("distributed", "tornado", "asyncio", *names):
         logging.getLogger(name).setLevel(logging.CRITICAL)
 
 

@@ -249,6 +249,8 @@ def test_pointmill_run_stops_with_a_clear_error_when_the_scheduler_dies(scene, t
         text = (tmp_path / "run.log").read_text()
         assert rc == 1 and took < 60, (rc, took, text[-2000:])
         assert "state: failed" in text and f"lost the Dask scheduler {dask.address}" in text
+        # one line says it (a traceback only with -v), and no claim that points were withheld by their files
+        assert "Traceback" not in text and "CancelledError" not in text and "not in the mosaic" not in text, text
         print(f"\npointmill run: exited {took:.1f} s after the scheduler was killed")
     finally:
         if proc.poll() is None:
