@@ -305,6 +305,13 @@ def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=No
     return report
 
 
+def mpts(rate: float) -> str:
+    """Millions of points per second, to two decimals, or two significant digits below 0.1 (a small
+    job's 0.0021, not 0.00)."""
+    m = rate / 1e6
+    return f"{m:.2f}" if m >= 0.1 or m == 0 else f"{m:.2g}"
+
+
 def print_report(report, out=None):
     out = out or sys.stdout  # looked up now: the stream at import time may be gone (pytest's capture)
     if report.total and report.skipped == report.total:
@@ -319,7 +326,7 @@ def print_report(report, out=None):
     parts.append(f"{report.failed} failed")
     rate = ""
     if report.points and report.elapsed > 0:
-        rate = f" ({report.points / report.elapsed / 1e6:.2f} M points/s)"
+        rate = f" ({mpts(report.points / report.elapsed)} M points/s)"
     print(f"state: {report.state.value}; {report.complete}/{report.total} chunks: {', '.join(parts)}; "
           f"{report.points:,} points in {report.elapsed:.1f} s{rate}", file=out)
     if report.error:

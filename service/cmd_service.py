@@ -176,8 +176,10 @@ def cmd_status(args) -> int:
         print(HEADER)
         print(_line(d))
         if p:
+            from .cmd_run import mpts
+
             eta = p.get("eta_s")
-            print(f"  {(p.get('points_per_s') or 0) / 1e6:.2f} M points/s, "
+            print(f"  {mpts(p.get('points_per_s') or 0)} M points/s, "
                   f"time left {'?' if eta is None else f'{eta:.0f} s'}")
         if d.get("chunks"):
             print("  chunks: " + ", ".join(f"{k} {v}" for k, v in sorted(d["chunks"].items())))

@@ -611,3 +611,14 @@ def test_9_run_help_says_which_options_need_input(capsys):
     out = capsys.readouterr().out
     assert "without a job file (these apply only with --input):" in out
     assert "--restart" in out and "--mode {full,resume,incremental,replace}" in out
+
+
+def test_7_a_small_job_s_rate_is_not_rounded_to_zero(capsys):
+    from pointmill.service.cmd_run import mpts, print_report
+    from pointmill.service.machine import JobState
+    from pointmill.service.report import JobReport
+
+    assert (mpts(5_880_732 / 57.5), mpts(11_284 / 5.7), mpts(0.0)) == ("0.10", "0.002", "0.00")
+    print_report(JobReport(state=JobState.SUCCEEDED, error=None, total=1, done=1, empty=0, skipped=0, failed=0,
+                           points=11_284, elapsed=5.7, points_per_s=11_284 / 5.7, retries=0))
+    assert "; 11,284 points in 5.7 s (0.002 M points/s)" in capsys.readouterr().out
