@@ -159,6 +159,19 @@ def _same_crs(a: str, b: str) -> bool:
         return a == b
 
 
+def set_aside_files(catalog, spec: JobSpec) -> dict[int, str]:
+    """file id -> reason, for the files a job leaves out and reports as lost (lost_files): those lying far
+    outside the mosaic CRS's area of use (a wrong CRS tag, :func:`~pointmill.catalog.crs.misplaced_files`),
+    but not those that reach it only by a ballpark operation (:func:`_ballpark_files`)."""
+    from pointmill.catalog.crs import misplaced_files
+
+    misplaced = misplaced_files(catalog, spec.crs)
+    if misplaced:
+        ballpark = _ballpark_files(catalog, spec, misplaced)
+        misplaced = {i: why for i, why in misplaced.items() if i not in ballpark}
+    return misplaced
+
+
 def _ballpark_files(catalog, spec: JobSpec, file_ids) -> set[int]:
     """Those of ``file_ids`` (files lying far outside the mosaic CRS's area of use) that reach the
     mosaic CRS only by a ballpark operation: a file in a CRS of its own far away (a Réunion tile in a
@@ -212,14 +225,10 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     except CatalogError as exc:
         raise SpecError([("catalog", str(exc))]) from None
     try:
-        from pointmill.catalog.crs import misplaced_files
 
         # files whose footprint lies far outside the mosaic CRS's area of use (a wrong CRS tag) are
         # left out of the extent and the plan, and reported (lost_files)
-        misplaced = misplaced_files(catalog, spec.crs)
-        if misplaced:  # far away in a CRS of its own, with no datum shift to the mosaic CRS: refused, not lost
-            ballpark = _ballpark_files(catalog, spec, misplaced)
-            misplaced = {i: why for i, why in misplaced.items() if i not in ballpark}
+        misplaced = set_aside_files(catalog, spec)
         if spec.area is None and spec.mode != "incremental":
             from .preflight import check_data_extent
 

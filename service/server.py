@@ -66,17 +66,18 @@ def _check_catalog(cat, spec: JobSpec, limits) -> None:
     if area is None:
         if not any(True for _ in cat.files("ok")):
             raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
+        from .job import set_aside_files
+
+        set_aside = set_aside_files(cat, spec)  # a wrong CRS tag: left out and reported, as the job will
         if spec.mode != "incremental":  # files far apart, a mostly empty area: a 422 listing the groups
             from pointmill.catalog.grid import TileGrid
 
             from .preflight import check_data_extent
 
-            check_data_extent(cat, spec, TileGrid(spec.tile, spec.cell))
+            check_data_extent(cat, spec, TileGrid(spec.tile, spec.cell), set_aside)
         if limits is not None:
-            from pointmill.catalog.crs import misplaced_files
-
             try:
-                bbox = catalog_extent(cat, spec.crs, misplaced_files(cat, spec.crs))
+                bbox = catalog_extent(cat, spec.crs, set_aside)
             except CatalogError as exc:
                 raise SpecError([("catalog", str(exc))]) from None
             errors = limits.check_extent(bbox, spec.tile, spec.cell, field="catalog")

@@ -228,10 +228,12 @@ def test_truncated_laz_inside_good_tiles(service, corpus, reference):
     rec = check_quarantined(service, corpus, reference, "truncated", data[: len(data) * 6 // 10],
                             "corrupt or truncated LAZ: chunk table offset")
     # every chunk is computed, none failed: the 80,000 good cells around it, and its own tile (no
-    # point of its own now: "empty", its DTM filled from the neighbours' ground)
-    assert (rec.report["done"], rec.report["empty"], rec.report["failed"]) == (8, 1, 0)
+    # point of its own now, but its DTM filled from the neighbours' ground: "done", not "empty")
+    assert (rec.report["done"], rec.report["empty"], rec.report["failed"]) == (9, 0, 0)
     dtm = arrays(rec.output)["dtm"]
-    assert np.isfinite(dtm).sum() == 90_000
+    centre = np.isfinite(dtm[100:200, 100:200]).sum()
+    assert np.isfinite(dtm).sum() - centre == 80_000  # every good cell around it
+    assert 0 < centre < 10_000  # filled from the neighbours' ground up to the DTM's max_fill, NaN beyond
 
 
 def test_plausible_but_wrong_projected_crs(service, corpus, reference):

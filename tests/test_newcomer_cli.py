@@ -527,7 +527,8 @@ def test_8_the_mosaic_report_names_transforms_quarantines_and_warnings(city, tmp
     rc, stdout, err = run_cli(capsys, "run", "--input", root / "tiles", root / "nocrs", tmp_path / "utm33", "--out",
                               out, "--tile", 100, "--scheduler", scheduler, "--quiet", "--report",
                               tmp_path / "rep.json")
-    assert rc == 0, err
+    # the file without a CRS is quarantined: its points are lost, so the job succeeded with warnings
+    assert rc == 3 and f"points lost (scan) {root / 'nocrs' / 'a.laz'}: the file has no CRS" in stdout, err
     assert "the others (EPSG:25833 (1 file)) are reprojected into it" in err
     rep = zarr.open_group(str(out), mode="r").attrs["pointmill:report"]
     assert rep == json.loads((tmp_path / "rep.json").read_text())
