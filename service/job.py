@@ -159,45 +159,6 @@ def _same_crs(a: str, b: str) -> bool:
         return a == b
 
 
-def set_aside_files(catalog, spec: JobSpec) -> dict[int, str]:
-    """file id -> reason, for the files a job leaves out and reports as lost (lost_files): those lying far
-    outside the mosaic CRS's area of use (a wrong CRS tag, :func:`~pointmill.catalog.crs.misplaced_files`),
-    but not those that reach it only by a ballpark operation (:func:`_ballpark_files`)."""
-    from pointmill.catalog.crs import misplaced_files
-
-    misplaced = misplaced_files(catalog, spec.crs)
-    if misplaced:
-        ballpark = _ballpark_files(catalog, spec, misplaced)
-        misplaced = {i: why for i, why in misplaced.items() if i not in ballpark}
-    return misplaced
-
-
-def _ballpark_files(catalog, spec: JobSpec, file_ids) -> set[int]:
-    """Those of ``file_ids`` (files lying far outside the mosaic CRS's area of use) that reach the
-    mosaic CRS only by a ballpark operation: a file in a CRS of its own far away (a Réunion tile in a
-    Lambert-93 job), not a wrong CRS tag. They stay in the job, to be refused with the groups of files
-    far apart or by the ballpark check (:mod:`service.preflight`), rather than left out as lost."""
-    from pyproj import CRS
-
-    from pointmill.catalog.transform import plan_transform
-
-    ids = set(file_ids)
-    records = [r for r in catalog.files("ok") if r.id in ids and r.effective_crs]
-    dst = CRS.from_user_input(spec.crs)
-    ballpark = set()
-    for src in {r.effective_crs for r in records}:
-        try:
-            if CRS.from_user_input(src).equals(dst):
-                continue
-            tp = plan_transform(src, dst.to_wkt("WKT2_2019"), grid_dir=spec.grid_dir, cell=spec.cell,
-                                helmert=spec.helmert_for(src))
-        except Exception:  # noqa: BLE001 - no operation at all: the plan's own checks say so
-            continue
-        if "ballpark" in (tp.description or "").lower():
-            ballpark |= {r.id for r in records if r.effective_crs == src}
-    return ballpark
-
-
 def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tuple[int, int]] | None = None,
                 limits: Limits | None = None, check_files=None) -> PreparedJob:
     """Validate ``spec`` against its catalogue, its ``mode`` and ``limits`` (default: the library's,
@@ -225,14 +186,26 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     except CatalogError as exc:
         raise SpecError([("catalog", str(exc))]) from None
     try:
-
-        # files whose footprint lies far outside the mosaic CRS's area of use (a wrong CRS tag) are
-        # left out of the extent and the plan, and reported (lost_files)
-        misplaced = set_aside_files(catalog, spec)
         if spec.area is None and spec.mode != "incremental":
             from .preflight import check_data_extent
 
-            check_data_extent(catalog, spec, grid, misplaced)  # files far apart, a mostly empty area: refused
+            # files far apart (a stray file in another CRS, or one tagged with a wrong CRS), a mostly
+            # empty area: refused before any work, listing the groups and how to pick one
+            check_data_extent(catalog, spec, grid)
+        from pointmill.catalog.crs import misplaced_files
+
+        # files whose footprint lies far outside the mosaic CRS's area of use are left out of the
+        # extent and the plan, and reported (lost_files); those only a ballpark operation would bring
+        # into the mosaic CRS are refused, naming them and their own CRS
+        misplaced = misplaced_files(catalog, spec.crs)
+        if misplaced:
+            from .preflight import check_transforms
+
+            far = [catalog.get(i) for i in sorted(misplaced)]
+            far_wkt = CRS.from_user_input(spec.crs).to_wkt("WKT2_2019")
+            check_transforms({src: plan_transform(src, far_wkt, grid_dir=spec.grid_dir, cell=spec.cell,
+                                                  helmert=spec.helmert_for(src))
+                              for src in {r.effective_crs for r in far}}, far, spec.crs)
         try:
             bbox, geom = _area_bbox_and_tiles(spec, catalog, grid, misplaced)
         except CatalogError:

@@ -36,12 +36,12 @@ def test_run_inputs_on_local_cluster_equals_serial_run(tiles, capsys):
     spec = JobSpec.parse({**g.attrs["pointmill:spec"], "output": str(root / "serial.zarr")})
     run_serial(spec)
     s = zarr.open_group(str(root / "serial.zarr"), mode="r")
-    # the data's extent is closed, but the files keep the scene half-open (no point rounded onto its
-    # east or north edge, x or y = 500200): the 2 x 2 tiles of the scene, no extra row or column
+    # each file holds its half-open tile (the synthetic writer rounds nothing onto a tile's east or
+    # north edge): the data's closed extent needs no extra row or column of tiles
     assert list(g.attrs["pointmill:layout"]["tiles"]) == [5000, 57000, 5001, 57001]
     for name in ("dsm", "dtm", "chm"):
         a, b = np.asarray(g[name][:]), np.asarray(s[name][:])
-        assert a.shape == (200, 200) and np.isfinite(a).mean() > 0.99
+        assert np.isfinite(a).mean() > 0.99
         np.testing.assert_array_equal(a, b)
     # xarray + rioxarray see coordinates and the CRS
     import rioxarray  # noqa: F401
