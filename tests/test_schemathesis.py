@@ -14,6 +14,10 @@ import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.specs.openapi import checks as oa_checks
 
+# imported here, not in the test: croniter's import runs `file` once (platform.architecture), a process
+# that the cost-marker check charges to the test that happens to trigger it (this one, run on its own)
+from pointmill.service.config import load_settings  # noqa: F401
+
 pytestmark = pytest.mark.slow
 
 TOKEN = "pm_schemathesis_token_0123456789abcdefghijkl"
