@@ -214,7 +214,9 @@ def _quiet_worker_logs() -> None:
 
 
 def _silence_dask_logs() -> None:
-    for name in ("distributed", "tornado", "asyncio"):
+    # dask's logging config gives some children a level of their own (distributed.client: warning)
+    names = [n for n in list(logging.root.manager.loggerDict) if n.startswith(("distributed.", "tornado.", "asyncio."))]
+    for name in ("distributed", "tornado", "asyncio", *names):
         logging.getLogger(name).setLevel(logging.CRITICAL)
 
 
@@ -293,12 +295,21 @@ def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=No
                      stop=stop)
         if display is not None:
             display.close()
+        if getattr(client, "status", "running") != "running":
+            _quiet_close.set()  # the scheduler is gone (the report says so): closing the client is noise
         if spec.area is None:  # every point of the files lies in the mosaic
             report.extras.setdefault("points_in_files", sum(int(r.point_count or 0) for r in prepared.plan.records))
         if stop.is_set() and report.state.value == "running":
             _err(f"pointmill: interrupted: {report.complete} of {report.total} chunks done and kept in "
                  f"{spec.output}; run the same command again to resume")
     return report
+
+
+def mpts(rate: float) -> str:
+    """Millions of points per second, to two decimals, or two significant digits below 0.1 (a small
+    job's 0.0021, not 0.00)."""
+    m = rate / 1e6
+    return f"{m:.2f}" if m >= 0.1 or m == 0 else f"{m:.2g}"
 
 
 def print_report(report, out=None):
@@ -315,13 +326,14 @@ def print_report(report, out=None):
     parts.append(f"{report.failed} failed")
     rate = ""
     if report.points and report.elapsed > 0:
-        rate = f" ({report.points / report.elapsed / 1e6:.2f} M points/s)"
+        rate = f" ({mpts(report.points / report.elapsed)} M points/s)"
     print(f"state: {report.state.value}; {report.complete}/{report.total} chunks: {', '.join(parts)}; "
           f"{report.points:,} points in {report.elapsed:.1f} s{rate}", file=out)
     if report.error:
         print(f"  {report.error}", file=out)
     in_files = report.extras.get("points_in_files")
-    if in_files and report.done and not report.skipped and not report.failed and in_files != report.points:
+    if (in_files and report.done and not report.skipped and not report.failed and report.complete == report.total
+            and in_files != report.points):  # a job that stopped early holds fewer points for that reason alone
         n = in_files - report.points
         print(f"  the input files hold {in_files:,} points; {n:,} {'is' if n == 1 else 'are'} not in the mosaic: "
               f"withheld or classed 7/18 by their file", file=out)

@@ -324,6 +324,27 @@ def test_4_the_readme_service_quick_start_works_as_printed(tmp_path, scheduler):
     assert sorted(p.name for p in (ROOT / "deploy").iterdir()) == deploy_before
 
 
+@pytest.mark.slow
+def test_4_the_demo_city_plans_the_readme_s_2_by_2_grid(tmp_path, capsys):
+    """The README's quick start prints a 2 × 2 grid of 400 m tiles for the 800 m city. A data extent is
+    closed (it holds the points on its east and north edges), so a point that the files' 1 mm rounding
+    put exactly on the city's edge added a row and a column of nearly empty tiles (3 × 3)."""
+    import laspy
+
+    from pointmill.testing.synthetic import demo_city
+
+    scene, paths = demo_city(tmp_path / "tiles", seed=0, density=0.5)
+    maxs = np.max([laspy.open(str(p)).header.maxs[:2] for p in paths], axis=0)
+    assert list(maxs) == [scene.bounds[2] - 0.001, scene.bounds[3] - 0.001]  # up to the edge, not on it
+    assert main(["catalog", "scan", str(tmp_path / "tiles"), "--db", str(tmp_path / "city.sqlite")]) == 0
+    (tmp_path / "city.toml").write_text('catalog = "city.sqlite"\noutput = "city.zarr"\ncrs = "EPSG:25832"\n'
+                                        'tile = 400\ncell = 1\n')
+    capsys.readouterr()
+    rc, out, err = run_cli(capsys, "plan", tmp_path / "city.toml")
+    assert rc == 0 and "grid: 2 × 2 tiles, 800 × 800 cells, x 500000–500800, y 5700000–5700800" in err
+    assert len(out.strip().splitlines()) == 4 and "4 chunk(s)" in err
+
+
 # -- 5. user errors: one line, a traceback only with -v --------------------------------------------
 def test_5_user_errors_are_one_line_saying_what_to_do(city, tmp_path, capsys, monkeypatch):
     root, _ = city
@@ -594,3 +615,14 @@ def test_9_run_help_says_which_options_need_input(capsys):
     out = capsys.readouterr().out
     assert "without a job file (these apply only with --input):" in out
     assert "--restart" in out and "--mode {full,resume,incremental,replace}" in out
+
+
+def test_7_a_small_job_s_rate_is_not_rounded_to_zero(capsys):
+    from pointmill.service.cmd_run import mpts, print_report
+    from pointmill.service.machine import JobState
+    from pointmill.service.report import JobReport
+
+    assert (mpts(5_880_732 / 57.5), mpts(11_284 / 5.7), mpts(0.0)) == ("0.10", "0.002", "0.00")
+    print_report(JobReport(state=JobState.SUCCEEDED, error=None, total=1, done=1, empty=0, skipped=0, failed=0,
+                           points=11_284, elapsed=5.7, points_per_s=11_284 / 5.7, retries=0))
+    assert "; 11,284 points in 5.7 s (0.002 M points/s)" in capsys.readouterr().out
