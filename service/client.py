@@ -195,7 +195,8 @@ class ProgressBar:
         from .progress import ProgressDisplay
 
         self.width = width
-        self.display = ProgressDisplay(stream, interval=0.0, width=110)
+        # on a terminal the line is rewritten at every poll; in a log, every 5 % of the work
+        self.display = ProgressDisplay(stream, width=110)
 
     def render(self, st: JobStatus) -> str:
         p = st.progress
@@ -210,11 +211,18 @@ class ProgressBar:
         fail = f" {failed} failed" if failed else ""
         stages = p.get("stages") or {}
         running = (" (" + ", ".join(f"{k} {v}" if v > 1 else k for k, v in stages.items()) + ")") if stages else ""
+        from .progress import mpts
+
         return (f"{st.id} [{bar}] {done}/{total if total is not None else '?'}{fail}{running} "
-                f"{(p.get('points_per_s') or 0) / 1e6:.2f} Mpts/s left {eta_s} {st.state}")
+                f"{mpts(p.get('points_per_s') or 0)} Mpts/s left {eta_s} {st.state}")
 
     def update(self, st: JobStatus):
-        self.display.show(self.render(st), final=st.done)
+        p = st.progress
+        frac = p.get("fraction")
+        if not isinstance(frac, (int, float)):
+            total = p.get("total")
+            frac = (p.get("done", 0) + p.get("failed", 0)) / total if total else None
+        self.display.show(self.render(st), final=st.done, fraction=frac)
 
     def close(self):
         self.display.close()

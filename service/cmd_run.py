@@ -305,14 +305,9 @@ def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=No
     return report
 
 
-def mpts(rate: float) -> str:
-    """Millions of points per second, to two decimals, or two significant digits below 0.1 (a small
-    job's 0.0021, not 0.00)."""
-    m = rate / 1e6
-    return f"{m:.2f}" if m >= 0.1 or m == 0 else f"{m:.2g}"
-
-
 def print_report(report, out=None):
+    from .progress import mpts
+
     out = out or sys.stdout  # looked up now: the stream at import time may be gone (pytest's capture)
     if report.total and report.skipped == report.total:
         print(f"state: {report.state.value}; all {report.total} chunks were already done from the same inputs: "

@@ -176,7 +176,7 @@ def cmd_status(args) -> int:
         print(HEADER)
         print(_line(d))
         if p:
-            from .cmd_run import mpts
+            from .progress import mpts
 
             eta = p.get("eta_s")
             print(f"  {mpts(p.get('points_per_s') or 0)} M points/s, "

@@ -65,7 +65,7 @@ class Progress:
             running = " | running: " + ", ".join((f"{n}× " if n > 1 else "") + s for s, n in sorted(
                 self.stages.items(), key=lambda kv: STAGES.index(kv[0]) if kv[0] in STAGES else 99))
         read = f" | {self.points_read / 1e6:.1f} M points read" if self.points_read else ""
-        rate = f" | {self.points_per_s / 1e6:6.2f} Mpts/s" if self.points else ""
+        rate = f" | {mpts(self.points_per_s):>6} Mpts/s" if self.points else ""
         return (f"chunks {self.done}/{total}{pct}{fail}{retry}{running}{read}{rate} | "
                 f"elapsed {hms(self.elapsed)} | left {eta}")
 
@@ -90,6 +90,13 @@ def hms(s: float) -> str:
     h, rem = divmod(s, 3600)
     m, sec = divmod(rem, 60)
     return f"{h}:{m:02d}:{sec:02d}" if h else f"{m:02d}:{sec:02d}"
+
+
+def mpts(rate: float) -> str:
+    """Millions of points per second, to two decimals, or two significant digits below 0.1 (a small
+    job's 0.0021, not 0.00)."""
+    m = rate / 1e6
+    return f"{m:.2f}" if m >= 0.1 or m == 0 else f"{m:.2g}"
 
 
 class ProgressDisplay:
