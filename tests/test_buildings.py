@@ -168,33 +168,59 @@ def test_grid_kernels_match_scipy():
 
 def test_object_rasters():
     win = RasterWindow(tile=10.0, cell=1.0, buffer=0.0)
-    # cell (row 0, col 0): 3 building points (max 9 m) and 1 tree point; cell (0, 1): 2 tree, 1 building;
-    # cell (0, 2): only ground; cell (0, 3): nothing (filled from its neighbours); the rest empty
-    x = np.array([0.2, 0.5, 0.7, 0.9, 1.2, 1.5, 1.8, 2.5, 3.5, 3.6]) + 0.0
+    # row 0 (y = 9.5): cell (0, 0) centre x = 0.5: roof points at 0.2 (8 m) and 0.55 (9 m, the nearest),
+    # a tree at 0.9; cell (0, 1): trees at 1.2 (6 m) and 1.5 (7 m, nearest), a 4 m roof point at 1.8;
+    # cell (0, 2): ground; cell (0, 3): nothing of its own, ground on both sides; cell (0, 4): ground
+    x = np.array([0.2, 0.55, 0.9, 1.2, 1.5, 1.8, 2.5, 4.5])
     y = np.full(len(x), 9.5)
-    hag = np.array([8.0, 9.0, 7.0, 12.0, 6.0, 7.0, 4.0, 0.0, 0.0, 0.0])
-    cls = np.array([6, 6, 6, 5, 5, 5, 6, 2, 2, 2], np.uint8)
-    x[9] = 4.5  # cell (0, 4): ground, so that (0, 3) is surrounded by ground and a tree
+    hag = np.array([8.0, 9.0, 12.0, 6.0, 7.0, 4.0, 0.0, 0.0])
+    cls = np.array([6, 6, 5, 5, 5, 6, 2, 2], np.uint8)
     bh, vh = object_rasters(win, x, y, hag, cls, MorphologyParams(), fill_passes=1)
-    # with return numbers only first returns vote: the tree's first return outvotes 1 roof point of 2
-    rn = np.array([1, 2, 2, 1, 1, 1, 1, 1, 1, 1])  # cell (0, 0): first returns 8 m roof and 12 m tree
+    assert bh[0, 0] == 9.0 and vh[0, 0] == 0.0  # the nearest point's class and height
+    assert bh[0, 1] == 0.0 and vh[0, 1] == 7.0  # vegetation: the cell's highest vegetation point
+    assert bh[0, 2] == 0.0 and vh[0, 2] == 0.0
+    assert bh[0, 3] == 0.0 and vh[0, 3] == 0.0  # from the points of its 3 x 3 block
+    assert bh[1, 0] == 9.0  # the block of (1, 0) holds (0, 0)'s points
+    assert bh[2, 0] == 0.0  # no point in its block: filled (one pass); 1 roof and 1 open neighbour: open
+    assert np.isnan(bh[3, 0]) and np.isnan(bh[5, 5])  # no data
+    # only first returns count when return numbers are given: the 9 m roof point is a second return,
+    # then the 8 m one too (the tree's first return is next)
+    rn = np.array([1, 2, 1, 1, 1, 1, 1, 1])
     bh2, vh2 = object_rasters(win, x, y, hag, cls, MorphologyParams(), rn, fill_passes=1)
-    assert bh2[0, 0] == 9.0  # half the first returns are roof: built (height from every roof point)
+    assert bh2[0, 0] == 8.0
     rn[0] = 2
     bh3, vh3 = object_rasters(win, x, y, hag, cls, MorphologyParams(), rn, fill_passes=1)
     assert bh3[0, 0] == 0.0 and vh3[0, 0] == 12.0
-    assert bh[0, 0] == 9.0 and vh[0, 0] == 0.0
-    assert bh[0, 1] == 0.0 and vh[0, 1] == 7.0
-    assert bh[0, 2] == 0.0 and vh[0, 2] == 0.0
-    assert bh[0, 3] == 0.0  # a no-data hole between ground cells is ground
-    assert np.isnan(bh[5, 5])  # far from any point: no data
-    assert np.isnan(bh[2, 0])
-    # a one-cell hole in a roof takes the roof's height
+    # a one-cell hole in a roof takes the roof's height (its block has points)
     xs, ys = np.meshgrid(np.arange(10) + 0.5, np.arange(10) + 0.5)
     keep = ~((xs == 4.5) & (ys == 4.5))
     bh, _ = object_rasters(win, xs[keep], ys[keep], np.full(keep.sum(), 10.0), np.full(keep.sum(), 6, np.uint8),
                            MorphologyParams())
     assert bh[5, 4] == 10.0 and np.all(bh == 10.0)
+
+
+def test_object_rasters_place_walls_between_cell_centres():
+    """Voronoi cells at the cell centres: a wall 0.3 cells past a row of centres, sampled sparsely
+    (about one point per cell), is not widened or narrowed on average, and the offset raster
+    puts it at its true sub-cell position."""
+    from pointmill.workers.walls import edge_offsets, wall_edges
+
+    rng = np.random.default_rng(3)
+    win = RasterWindow(tile=40.0, cell=1.0, buffer=0.0)
+    widths, walls = [], []
+    for k in range(40):
+        wall = 20.0 + rng.uniform(-0.5, 0.5)  # roof for x < wall, ground beyond
+        x, y = rng.uniform(0, 40, 1600), rng.uniform(0, 40, 1600)
+        roof = x < wall
+        bh, _, off = object_rasters(win, x, y, np.where(roof, 10.0, 0.0), np.where(roof, 6, 2).astype(np.uint8),
+                                    MorphologyParams(), with_offset=True)
+        widths.append((bh[5:35] > 0).sum(axis=1).mean() - wall)  # building cells per row minus the true width
+        e = wall_edges(bh, 1.0)
+        east = (e["nx"] > 0) & (e["orow"] >= 5) & (e["orow"] < 35)
+        pos = e["e"][east] / 2.0 + edge_offsets(e, off)[east]  # sub-cell wall position (cells from x = 0)
+        walls.append(np.median(pos) - wall)
+    assert abs(np.mean(widths)) < 0.05, np.mean(widths)  # unbiased (a per-cell majority is not)
+    assert abs(np.mean(walls)) < 0.05 and np.std(walls) < 0.15, (np.mean(walls), np.std(walls))
 
 
 @pytest.mark.realdata

@@ -351,7 +351,12 @@ def test_seam_free_one_tile_equals_nine():
     big = tile_raster(polys, hs, 3 * tile)
     big[BUF + 195:BUF + 206, BUF + 180:BUF + 230] = np.nan
     veg = np.where((np.arange(big.shape[1])[None, :] % 37) < 9, 5.0, 0.0) * np.ones_like(big)
-    one = tile_morphology(big, veg, CELL, PARAMS, BUF)
+    # a wall offset raster (as object_rasters gives: signed, NaN away from walls), a pure function of position
+    rr_, cc_ = np.mgrid[0:big.shape[0], 0:big.shape[1]]
+    off = np.where(np.arange(big.size).reshape(big.shape) % 3 == 0, np.nan,
+                   np.where(big > 0, 0.05 + 0.2 * np.abs(np.sin(rr_ * 0.7 + cc_ * 1.3)),
+                            -0.05 - 0.2 * np.abs(np.cos(rr_ * 1.1 - cc_ * 0.4))))
+    one = tile_morphology(big, veg, CELL, PARAMS, BUF, wall_offset=off)
     assert one["lambda_p"].shape == (3, 3) and one["lambda_p"].min() > 0.02
     n = int(tile / CELL)
     for ti in range(3):
@@ -361,7 +366,8 @@ def test_seam_free_one_tile_equals_nine():
             c0 = ti * n
             sub = big[r0:r0 + n + 2 * BUF, c0:c0 + n + 2 * BUF]
             vsub = veg[r0:r0 + n + 2 * BUF, c0:c0 + n + 2 * BUF]
-            res = tile_morphology(sub, vsub, CELL, PARAMS, BUF)
+            osub = off[r0:r0 + n + 2 * BUF, c0:c0 + n + 2 * BUF]
+            res = tile_morphology(sub, vsub, CELL, PARAMS, BUF, wall_offset=osub)
             for key in LAYERS_2D:
                 np.testing.assert_allclose(res[key], one[key][2 - tj:3 - tj, ti:ti + 1], rtol=1e-12, atol=1e-12,
                                            err_msg=f"{key} tile {ti},{tj}")

@@ -116,8 +116,8 @@ def morphology_layers(chunk: PointChunk, layers: dict[str, np.ndarray], ctx) -> 
     hag = z_above(win, layers["dtm"], sub)
     cls = classify_objects(sub, hag, p)
     chunk.classification[idx] = cls  # written back: the chunk now carries object classes
-    bh_s, vh_s = object_rasters(sub_win, sub.x, sub.y, hag, cls, p, sub.return_number)
-    morph = tile_morphology(bh_s, vh_s, win.cell, p, bm)
+    bh_s, vh_s, off_s = object_rasters(sub_win, sub.x, sub.y, hag, cls, p, sub.return_number, with_offset=True)
+    morph = tile_morphology(bh_s, vh_s, win.cell, p, bm, wall_offset=off_s)
     out = {f"morph:{k}": v.astype(np.float32) for k, v in morph.items() if k in MORPH_LAYERS}
     # back on the chunk's buffered window, like the other base-grid layers (NaN beyond the stage's reach)
     o = win.b - bm

@@ -1,0 +1,240 @@
+"""Building detection without vendor classes (``use_classes = false``) against every vendor-classified file.
+
+    python bench/bench_buildings.py [--data DIR] [--cv] [--json out.json]
+
+Every file of ../shared/data with buildings (ASPRS class 6) and a usable CRS, grouped by
+site (contiguous tiles are processed together, as one chunk). Each file is read, scaled
+to metres (feet files), stripped of its classes (everything becomes class 1: a raw
+cloud), and run through the pipeline's noise and ground stages (SMRF, ``urban`` preset)
+and DTM; then the geometric classifier (workers.buildings.classify_objects) gives the
+points their classes, and object_rasters the building mask at the base cell (0.5 m, or
+1 m below 4 pts/m²). The reference is the same mask made from the vendor's classes with
+the same heights above ground. Per file: IoU, precision, recall of the building cells,
+and the median |Δλp| over the 25 m cells the data covers that hold buildings.
+
+``--cv`` cross-validates the classifier's choice of thresholds by site: for each site,
+the candidate (workers.buildings.CANDIDATES) with the best mean IoU over the *other*
+sites is chosen and scored on the held-out one.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+US_FT = 1200.0 / 3937.0
+FT = 0.3048
+
+# site: [(file, unit in metres)]; comments: location, CRS, what the file is
+SITES = {
+    "IGN urban tiles": [(f"ign/test_data_{t}_LA93_IGN69.laz", 1.0) for t in
+                        ("77050_627755", "77050_627760", "77055_627755", "77055_627760", "77060_627755",
+                         "77060_627760")],  # EPSG:2154, six contiguous 50 m tiles, ~30 pts/m²
+    "IGN 870000_6618000": [("ign/870000_6618000.subset.postValidation.laz", 1.0)],  # EPSG:2154, 11 pts/m²
+    "IGN semis 2023": [("ign/test_semis_2023_0299_6802_LA93_IGN69.laz", 1.0),
+                       ("ign/test_semis_2023_0300_6802_LA93_IGN69.laz", 1.0)],  # EPSG:2154, decimated, 1 pt/m²
+    "PDAL extra bytes": [("pdal/las_with_several_extra_byte_bloc.laz", 1.0)],  # EPSG:2154, 8 pts/m²
+    "Autzen (Oregon)": [("misc/autzen_test.copc.laz", FT)],  # EPSG:2992+6360 (ft), thinned, 1 pt/m²
+    "laspy EPSG:6880": [("laspy/file_with_both_wkt_and_geotiff_vlrs.las", US_FT)],  # ftUS, 100 pts/m², single returns
+    "PDAL sample_c": [("pdal/sample_c.las", 1.0)],  # no CRS (coordinates taken as metres), 5 pts/m²
+    "St Barthélemy": [("ign/St_Barth_RGAF09_UTM20N_IGN_1988_SB_subset_100m.laz", 1.0)],  # no CRS, UTM 20N by name
+}
+LP_CELL = 25.0
+
+
+def data_dir(arg: str | None) -> Path:
+    if arg:
+        return Path(arg)
+    env = os.environ.get("POINTMILL_SHARED_DATA")
+    return Path(env) if env else ROOT.parent / "shared" / "data"
+
+
+@dataclass
+class Site:
+    name: str
+    files: list[str]
+    chunk: object  # PointChunk after the pipeline's noise and ground stages (classes: 1, 2, 7)
+    hag: np.ndarray
+    vendor: np.ndarray  # vendor classes
+    file_id: np.ndarray
+    cell: float
+    win: object
+
+
+def load_site(name: str, files, data: Path, own_dtm: bool = False) -> Site:
+    """Read a site's files as one raw cloud (in metres) and run the noise and ground stages.
+
+    Heights above ground come from a TIN of the vendor's ground points (so that the
+    classifier is judged on its own), or with ``own_dtm`` from the pipeline's DTM."""
+    import laspy
+
+    from pointmill.catalog.grid import MosaicLayout, TileGrid
+    from pointmill.workers import raster
+    from pointmill.workers.chunk import PointChunk
+    from pointmill.workers.ground import resolve
+    from pointmill.workers.noise import NoiseParams
+    from pointmill.workers.pipeline import JobContext, process_points
+
+    cols = {k: [] for k in ("x", "y", "z", "c", "rn", "nr", "f")}
+    for k, (f, unit) in enumerate(files):
+        las = laspy.read(str(data / f))
+        keep = ~np.asarray(las.withheld, bool) if "withheld" in las.point_format.dimension_names else None
+        for key, v in (("x", las.x * unit), ("y", las.y * unit), ("z", las.z * unit), ("c", las.classification),
+                       ("rn", las.return_number), ("nr", las.number_of_returns)):
+            v = np.asarray(v)
+            cols[key].append(v if keep is None else v[keep])
+        cols["f"].append(np.full(len(cols["x"][-1]), k, np.int16))
+    x, y, z, c, rn, nr, fid = (np.concatenate(cols[k]) for k in ("x", "y", "z", "c", "rn", "nr", "f"))
+    keep = ~np.isin(c, (7, 18))  # the reader drops the vendor's noise
+    x, y, z, c, rn, nr, fid = (a[keep] for a in (x, y, z, c, rn, nr, fid))
+    rn = np.maximum(rn, 1).astype(np.uint8)
+    nr = np.maximum(nr, rn).astype(np.uint8)
+    dens = len(x) / max(1.0, _occupied_area(x, y))
+    cell = 0.5 if dens >= 4.0 else 1.0
+    ox, oy = math.floor(x.min() / LP_CELL) * LP_CELL, math.floor(y.min() / LP_CELL) * LP_CELL
+    tile = max(math.ceil((x.max() - ox) / LP_CELL), math.ceil((y.max() - oy) / LP_CELL)) * LP_CELL
+    buffer = 30.0
+    chunk = PointChunk(x - ox, y - oy, z.astype(np.float64), np.ones(len(x), np.uint8), rn, nr, (ox, oy),
+                       (ox - buffer, oy - buffer, ox + tile + buffer, oy + tile + buffer),
+                       (ox, oy, ox + tile, oy + tile))
+    ctx = JobContext(output="", layout=MosaicLayout(TileGrid(tile, cell), 0, 0, 0, 0), crs_wkt="",
+                     products=("dsm", "dtm", "chm"), buffer=buffer, ground_method="smrf",
+                     ground_params=resolve("smrf", "urban"), noise_params=NoiseParams())
+    prod = process_points(chunk, ctx)
+    win = ctx.window
+    out = prod.chunk
+    if own_dtm:
+        grid = prod.layers["dtm"]
+    else:  # the vendor's ground, in the classes too (our noise flags stay)
+        g = c == 2
+        grid = raster.dtm(win, chunk.x[g], chunk.y[g], chunk.z[g], margin=buffer).z
+        out.classification = np.where(out.classification == 7, 7, np.where(g, 2, 1)).astype(np.uint8)
+    hag = out.z - raster.sample_bilinear(win, grid, out.x, out.y)
+    return Site(name, [f for f, _ in files], out, hag, c.astype(np.uint8), fid, cell, win)
+
+
+def _occupied_area(x, y) -> float:
+    cx = np.floor(x - x.min()).astype(np.int64)
+    cy = np.floor(y - y.min()).astype(np.int64)
+    return float(len(np.unique(cx * (int(cy.max()) + 1) + cy)))
+
+
+def masks(site: Site, params, **overrides):
+    """(ours, vendor) building masks (float rasters: >0 building, 0 not, NaN no data)."""
+    from pointmill.workers.buildings import classify_objects, object_rasters
+
+    ch = site.chunk
+    ours = classify_objects(ch, site.hag, params, **overrides)
+    mine, _ = object_rasters(site.win, ch.x, ch.y, site.hag, ours, params, ch.return_number)
+    vendor_cls = np.where(ch.classification == 2, 2, site.vendor).astype(np.uint8)
+    vend, _ = object_rasters(site.win, ch.x, ch.y, site.hag, vendor_cls, params, ch.return_number)
+    return mine, vend, ours
+
+
+def scores(site: Site, mine, vend) -> list[dict]:
+    """Per file: IoU, precision, recall, median |Δλp| over its 25 m cells."""
+    win = site.win
+    xs, ys = win.centres()
+    X, Y = np.meshgrid(xs, ys)
+    ch = site.chunk
+    out = []
+    for k, f in enumerate(site.files):
+        sel = site.file_id == k
+        fx, fy = ch.x[sel], ch.y[sel]
+        inside = (X >= fx.min()) & (X < fx.max()) & (Y >= fy.min()) & (Y < fy.max())
+        ok = inside & np.isfinite(mine) & np.isfinite(vend)
+        bm, bv = (mine > 0) & ok, (vend > 0) & ok
+        tp, fp, fn = (bm & bv).sum(), (bm & ~bv).sum(), (~bm & bv).sum()
+        # λp over the 25 m cells mostly covered by data
+        ci = np.floor(X / LP_CELL).astype(np.int64)
+        cj = np.floor(Y / LP_CELL).astype(np.int64)
+        key = (ci - ci.min()) * (cj.max() - cj.min() + 1) + (cj - cj.min())
+        n_all = np.bincount(key[inside].ravel(), minlength=key.max() + 1)
+        n_ok = np.bincount(key[ok].ravel(), minlength=key.max() + 1)
+        n_m = np.bincount(key[bm].ravel(), minlength=key.max() + 1)
+        n_v = np.bincount(key[bv].ravel(), minlength=key.max() + 1)
+        full = (n_ok >= 0.9 * (LP_CELL / win.cell) ** 2) & ((n_m > 0) | (n_v > 0))  # covered, with buildings
+        dlp = np.abs(n_m[full] - n_v[full]) / n_ok[full]
+        out.append({"file": f, "cell": win.cell, "building_cells": int(bv.sum()),
+                    "iou": float(tp / max(1, tp + fp + fn)), "precision": float(tp / max(1, tp + fp)),
+                    "recall": float(tp / max(1, tp + fn)), "lp_cells": int(full.sum()),
+                    "lp_vendor": float(np.mean(n_v[full] / n_ok[full])) if full.any() else float("nan"),
+                    "lp_abs_median": float(np.median(dlp)) if full.any() else float("nan"),
+                    "tp": int(tp), "fp": int(fp), "fn": int(fn)})
+    return out
+
+
+def site_iou(rows) -> float:
+    tp = sum(r["tp"] for r in rows)
+    fp = sum(r["fp"] for r in rows)
+    fn = sum(r["fn"] for r in rows)
+    return tp / max(1, tp + fp + fn)
+
+
+def print_rows(rows, title):
+    print(f"\n{title}")
+    print(f"{'file':<52s} {'cell':>4s} {'bld cells':>9s} {'IoU':>6s} {'prec':>6s} {'recall':>6s} "
+          f"{'λp':>6s} {'|Δλp|':>6s} {'cells':>5s}")
+    for r in rows:
+        print(f"{r['file']:<52s} {r['cell']:4.1f} {r['building_cells']:9d} {r['iou']:6.3f} {r['precision']:6.3f} "
+              f"{r['recall']:6.3f} {r['lp_vendor']:6.3f} {r['lp_abs_median']:6.3f} {r['lp_cells']:5d}")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", help="the shared sample data (default: $POINTMILL_SHARED_DATA or ../shared/data)")
+    ap.add_argument("--cv", action="store_true", help="leave-one-site-out choice of the classifier's thresholds")
+    ap.add_argument("--json", help="write the per-file figures here")
+    ap.add_argument("--own-dtm", action="store_true", help="heights above the pipeline's DTM, not the vendor's ground")
+    args = ap.parse_args(argv)
+    from pointmill.workers.morphology import MorphologyParams
+
+    data = data_dir(args.data)
+    if not data.exists():
+        print(f"no sample data at {data}")
+        return 1
+    t0 = time.perf_counter()
+    sites = [load_site(name, files, data, args.own_dtm) for name, files in SITES.items()]
+    print(f"loaded {len(sites)} sites in {time.perf_counter() - t0:.0f} s")
+    p = MorphologyParams(use_classes=False)
+    rows = []
+    for s in sites:
+        mine, vend, _ = masks(s, p)
+        rows += scores(s, mine, vend)
+    print_rows(rows, "defaults (use_classes = false)")
+    ious = [r["iou"] for r in rows]
+    lps = [r["lp_abs_median"] for r in rows if np.isfinite(r["lp_abs_median"])]
+    print(f"median IoU over files {np.median(ious):.3f}, min {np.min(ious):.3f}; median |Δλp| {np.median(lps):.3f}")
+    out = {"defaults": rows}
+    if args.cv:
+        from pointmill.workers.buildings import CANDIDATES
+
+        grid = {}
+        for ci, cand in enumerate(CANDIDATES):
+            grid[ci] = {s.name: scores(s, *masks(s, p, **cand)[:2]) for s in sites}
+        cv_rows = []
+        print("\nleave-one-site-out: the thresholds best on the other sites, scored on the held-out one")
+        for s in sites:
+            best = max(grid, key=lambda ci: np.mean([site_iou(grid[ci][o.name]) for o in sites if o is not s]))
+            r = grid[best][s.name]
+            cv_rows += r
+            print(f"  {s.name:<22s} candidate {best}: {CANDIDATES[best]}  held-out IoU {site_iou(r):.3f}")
+        print_rows(cv_rows, "held-out (cross-validated)")
+        out["cv"] = cv_rows
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
