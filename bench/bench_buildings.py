@@ -129,16 +129,25 @@ def _occupied_area(x, y) -> float:
     return float(len(np.unique(cx * (int(cy.max()) + 1) + cy)))
 
 
-def masks(site: Site, params, **overrides):
-    """(ours, vendor) building masks (float rasters: >0 building, 0 not, NaN no data)."""
+def vendor_mask(site: Site, params):
+    from pointmill.workers.buildings import object_rasters
+
+    ch = site.chunk
+    vendor_cls = np.where(ch.classification == 2, 2, site.vendor).astype(np.uint8)
+    return object_rasters(site.win, ch.x, ch.y, site.hag, vendor_cls, params, ch.return_number)[0]
+
+
+def our_masks(site: Site, params, thresholds=None):
+    """Our building mask(s) (float rasters: >0 building, 0 not, NaN no data); a list when
+    ``thresholds`` is a list (one classification per candidate, from the same features)."""
     from pointmill.workers.buildings import classify_objects, object_rasters
 
     ch = site.chunk
-    ours = classify_objects(ch, site.hag, params, **overrides)
-    mine, _ = object_rasters(site.win, ch.x, ch.y, site.hag, ours, params, ch.return_number)
-    vendor_cls = np.where(ch.classification == 2, 2, site.vendor).astype(np.uint8)
-    vend, _ = object_rasters(site.win, ch.x, ch.y, site.hag, vendor_cls, params, ch.return_number)
-    return mine, vend, ours
+    ours = classify_objects(ch, site.hag, params, thresholds)
+    one = not isinstance(ours, list)
+    out = [object_rasters(site.win, ch.x, ch.y, site.hag, c, params, ch.return_number)[0]
+           for c in ([ours] if one else ours)]
+    return out[0] if one else out
 
 
 def scores(site: Site, mine, vend) -> list[dict]:
@@ -208,9 +217,9 @@ def main(argv=None) -> int:
     print(f"loaded {len(sites)} sites in {time.perf_counter() - t0:.0f} s")
     p = MorphologyParams(use_classes=False)
     rows = []
+    vend = {s.name: vendor_mask(s, p) for s in sites}
     for s in sites:
-        mine, vend, _ = masks(s, p)
-        rows += scores(s, mine, vend)
+        rows += scores(s, our_masks(s, p), vend[s.name])
     print_rows(rows, "defaults (use_classes = false)")
     ious = [r["iou"] for r in rows]
     lps = [r["lp_abs_median"] for r in rows if np.isfinite(r["lp_abs_median"])]
@@ -219,9 +228,10 @@ def main(argv=None) -> int:
     if args.cv:
         from pointmill.workers.buildings import CANDIDATES
 
-        grid = {}
-        for ci, cand in enumerate(CANDIDATES):
-            grid[ci] = {s.name: scores(s, *masks(s, p, **cand)[:2]) for s in sites}
+        grid = {ci: {} for ci in range(len(CANDIDATES))}
+        for s in sites:
+            for ci, mine in enumerate(our_masks(s, p, list(CANDIDATES))):
+                grid[ci][s.name] = scores(s, mine, vend[s.name])
         cv_rows = []
         print("\nleave-one-site-out: the thresholds best on the other sites, scored on the held-out one")
         for s in sites:

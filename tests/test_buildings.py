@@ -1,6 +1,7 @@
 """Building / vegetation classification from point geometry, and the object rasters."""
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -12,7 +13,7 @@ from pointmill.workers.morphology import MorphologyParams
 from pointmill.workers.raster import RasterWindow
 from pointmill.testing.synthetic import make_scene, sample_points
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(os.environ.get("POINTMILL_SHARED_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data")
 IGN = sorted((DATA / "ign").glob("test_data_770*.laz")) if DATA.exists() else []
 
 
@@ -138,7 +139,7 @@ def test_grid_kernels_match_scipy():
     """The numba box sum, disc opening and bilinear sampling against scipy's."""
     from scipy import ndimage
 
-    from pointmill.workers.buildings import _CORE_SHARE, _box_sum, _opening_zone
+    from pointmill.workers.buildings import THRESHOLDS, _box_sum, _opening_zone
     from pointmill.workers.raster import sample_bilinear
 
     rng = np.random.default_rng(4)
@@ -152,9 +153,10 @@ def test_grid_kernels_match_scipy():
         n_cand = rng.integers(0, 4, (60, 70)) * (rng.random((60, 70)) < 0.4)
         n_all = n_cand + rng.integers(0, 3, (60, 70))
         dsum = lambda g: ndimage.convolve(g.astype(float), disc.astype(float), mode="constant")  # noqa: E731
-        core = (n_cand > 0) & (dsum(n_cand) >= _CORE_SHARE * dsum(n_all))
+        core_share = THRESHOLDS["core_share"]
+        core = (n_cand > 0) & (dsum(n_cand) >= core_share * dsum(n_all))
         want = ndimage.binary_dilation(core, structure=disc) & (n_cand > 0)
-        np.testing.assert_array_equal(_opening_zone(n_cand, n_all, rc), want)
+        np.testing.assert_array_equal(_opening_zone(n_cand, n_all, rc, core_share), want)
     win = RasterWindow(tile=20.0, cell=0.5, buffer=2.0)
     g = rng.normal(100.0, 5.0, win.shape)
     g[7, 9] = np.nan
@@ -262,3 +264,26 @@ def test_ign_building_mask_matches_vendor_class_6():
     lp_v = bv.reshape(4, 50, 6, 50).mean(axis=(1, 3))
     assert np.median(np.abs(lp_m - lp_v)) <= 0.05
     assert 0.15 < lp_v.mean() < 0.5  # a real urban scene
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+@pytest.mark.skipif(not (DATA / "ign").exists(), reason="../shared/data absent")
+def test_classifier_on_other_surveys():
+    """Raw clouds (classes stripped) from three other surveys than the IGN urban tiles (figures of
+    bench/bench_buildings.py; the default thresholds are also those chosen with St Barthélemy or
+    sample_c held out, and with the laspy sample held out they give 0.899)."""
+    import importlib.util
+    import sys
+
+    spec = importlib.util.spec_from_file_location("bench_buildings", Path(__file__).resolve().parents[1] / "bench"
+                                                  / "bench_buildings.py")
+    bb = importlib.util.module_from_spec(spec)
+    sys.modules.setdefault("bench_buildings", bb)
+    spec.loader.exec_module(bb)
+    p = MorphologyParams(use_classes=False)
+    for name, floor in (("St Barthélemy", 0.88), ("laspy EPSG:6880", 0.88), ("PDAL sample_c", 0.98)):
+        site = bb.load_site(name, bb.SITES[name], DATA)
+        (row,) = bb.scores(site, bb.our_masks(site, p), bb.vendor_mask(site, p))
+        assert row["iou"] >= floor, (name, row)
+        assert row["precision"] >= 0.93 and row["recall"] >= 0.9, (name, row)

@@ -67,9 +67,13 @@ _FEATURE_GRID = 1.0  # m, one feature query per cell (adjusted likewise)
 _PLANE_TOL = 0.1  # m: neighbours this close to the fitted plane are inliers
 _MIN_INLIERS = 0.9
 _MAX_CURVATURE = 0.02
-_MIN_PLANAR_SHARE = 0.3
-_MAX_MULTI_SHARE = 0.7
-_CORE_SHARE = 0.8
+_REFITS = 2  # refits of a feature plane on its inliers
+_DENSITY_WINDOW = 2  # feature cells on each side over which the survey density is counted
+# thresholds of the vote and the opening, chosen by leave-one-site-out cross-validation over
+# every vendor-classified sample (bench/bench_buildings.py --cv): the candidates and the default
+CANDIDATES = tuple({"min_planar_share": a, "max_multi_share": b, "core_share": c}
+                   for a in (0.2, 0.25, 0.3) for b in (0.6, 0.7, 0.8) for c in (0.7, 0.8))
+THRESHOLDS = {"min_planar_share": 0.2, "max_multi_share": 0.7, "core_share": 0.7}
 
 
 # ----------------------------------------------------------------------------- features
@@ -128,25 +132,28 @@ def _before(x, y, z, a, b):
 
 
 @numba.njit(cache=True, nogil=True)
-def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, ncy, cell, k, radius, tol, out):
+def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, ncy, cell, k, radii, tol, out):
     """Covariance features of the k nearest neighbours (within ``radius``) of every point.
 
     Points are sorted by grid cell (``cstart``/``ccount`` per cell, cell of each point in
     ``cx``, ``cy``; cell (cx, cy) spans x in [(gx0 + cx)·cell, (gx0 + cx + 1)·cell)) and
     by z within a cell; rings of cells are searched until the k-th
     distance is certain, each cell only in the z slab that can still hold a neighbour.
-    Features are computed for the points whose ``dest`` is not negative and written to
-    row ``dest`` of ``out``; its columns: count, λ1, λ2, λ3, normal z, inlier share,
-    multi-return share."""
+    Features are computed for the points whose ``dest`` is not negative, within
+    ``radii[dest]``, and written to row ``dest`` of ``out``; its columns: count, λ1, λ2, λ3,
+    normal z, inlier share, multi-return share. The plane is refitted twice on the
+    neighbours within 2·``tol`` of it, so that a point near a ridge gets its roof face's
+    plane rather than the compromise across both faces."""
     n = x.shape[0]
     bd = np.empty(k)
     bj = np.empty(k, np.int64)
-    r2max = radius * radius
-    maxring = int(math.ceil(radius / cell))
     for i in range(n):
         o = dest[i]
         if o < 0:
             continue
+        radius = radii[o]
+        r2max = radius * radius
+        maxring = int(math.ceil(radius / cell))
         m = 0
         ring = 0
         while True:
@@ -202,7 +209,7 @@ def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, n
             ring += 1
         out[o, 0] = m
         if m < 3:
-            for t in range(1, 7):
+            for t in range(1, 8):
                 out[o, t] = np.nan
             continue
         mx = 0.0
@@ -231,18 +238,55 @@ def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, n
             a22 += dz * dz
             mu += multi[j]
         e3, e2, e1, nx, ny, nz = _sym3_eig(a00 / m, a01 / m, a02 / m, a11 / m, a12 / m, a22 / m)
+        out[o, 1] = e1
+        out[o, 2] = e2
+        out[o, 3] = e3
+        out[o, 4] = abs(nz)
+        out[o, 6] = mu / m
+        s_all = e1 + e2 + e3
+        out[o, 7] = e3 / s_all if s_all > 0 else np.nan
+        for _ in range(_REFITS):
+            c = 0
+            px = 0.0
+            py = 0.0
+            pz = 0.0
+            for t in range(m):
+                j = bj[t]
+                if abs((x[j] - mx) * nx + (y[j] - my) * ny + (z[j] - mz) * nz) < 2.0 * tol:
+                    c += 1
+                    px += x[j]
+                    py += y[j]
+                    pz += z[j]
+            if c < 5 or c == m:
+                break
+            px /= c
+            py /= c
+            pz /= c
+            b00 = b01 = b02 = b11 = b12 = b22 = 0.0
+            for t in range(m):
+                j = bj[t]
+                if abs((x[j] - mx) * nx + (y[j] - my) * ny + (z[j] - mz) * nz) < 2.0 * tol:
+                    dx = x[j] - px
+                    dy = y[j] - py
+                    dz = z[j] - pz
+                    b00 += dx * dx
+                    b01 += dx * dy
+                    b02 += dx * dz
+                    b11 += dy * dy
+                    b12 += dy * dz
+                    b22 += dz * dz
+            f3, f2, f1, nx, ny, nz = _sym3_eig(b00 / c, b01 / c, b02 / c, b11 / c, b12 / c, b22 / c)
+            mx = px
+            my = py
+            mz = pz
+            out[o, 7] = f3 / (f1 + f2 + f3) if f1 + f2 + f3 > 0 else np.nan
         inl = 0
         for t in range(m):
             j = bj[t]
             d = (x[j] - mx) * nx + (y[j] - my) * ny + (z[j] - mz) * nz
             if abs(d) < tol:
                 inl += 1
-        out[o, 1] = e1
-        out[o, 2] = e2
-        out[o, 3] = e3
-        out[o, 4] = abs(nz)
         out[o, 5] = inl / m
-        out[o, 6] = mu / m
 
 
 @numba.njit(cache=True, nogil=True)
@@ -287,22 +331,24 @@ def point_features(x, y, z, multi, k: int = 16, radius: float = 1.5, tol: float 
     the result for a point does not depend on the order or on points beyond ``radius``.
     """
     n = len(x)
-    out = np.full((n, 7), np.nan)
+    out = np.full((n, 8), np.nan)
     q = np.nonzero(np.ones(n, np.bool_) if query is None else np.asarray(query, np.bool_))[0]
     out[q] = _features(x, y, z, multi, q, k, radius, tol)
     return _feature_dict(out)
 
 
-def _features(x, y, z, multi, query_idx, k: int, radius: float, tol: float) -> np.ndarray:
-    """The raw features (columns of :func:`_knn_features`) of the points ``query_idx``."""
+def _features(x, y, z, multi, query_idx, k: int, radius, tol: float) -> np.ndarray:
+    """The raw features (columns of :func:`_knn_features`) of the points ``query_idx``, each
+    within ``radius`` (one value, or one per query point)."""
     x = np.asarray(x, np.float64)
     y = np.asarray(y, np.float64)
     z = np.asarray(z, np.float64)
     n = len(x)
-    res = np.full((len(query_idx), 7), np.nan)
+    res = np.full((len(query_idx), 8), np.nan)
     if n == 0 or len(query_idx) == 0:
         return res
-    cell = max(radius / 3.0, 0.25)
+    radii = np.ascontiguousarray(np.broadcast_to(np.asarray(radius, np.float64), (len(query_idx),)))
+    cell = max(float(radii.min()) / 3.0, 0.25)
     gx = np.floor(x / cell).astype(np.int64)
     gy = np.floor(y / cell).astype(np.int64)
     gx0, gy0 = gx.min(), gy.min()
@@ -317,7 +363,7 @@ def _features(x, y, z, multi, query_idx, k: int, radius: float, tol: float) -> n
     dest = np.full(n, -1, np.int64)
     dest[query_idx] = np.arange(len(query_idx))
     _knn_features(x[order], y[order], z[order], np.asarray(multi, np.float64)[order], dest[order], cstart, ccount,
-                  gx[order], gy[order], int(gx0), int(gy0), ncx, ncy, cell, int(k), float(radius), float(tol), res)
+                  gx[order], gy[order], int(gx0), int(gy0), ncx, ncy, cell, int(k), radii, float(tol), res)
     return res
 
 
@@ -377,14 +423,14 @@ def _disc_half_widths(r_cells: float) -> np.ndarray:
                      for dy in range(-n, n + 1)], np.int64)
 
 
-def _opening_zone(n_cand: np.ndarray, n_all: np.ndarray, r_cells: float) -> np.ndarray:
+def _opening_zone(n_cand: np.ndarray, n_all: np.ndarray, r_cells: float, core_share: float) -> np.ndarray:
     """Cells holding candidates within the disc of radius ``r_cells`` of a *core* cell.
 
-    A core cell holds candidates, and candidates make at least ``_CORE_SHARE`` of all
+    A core cell holds candidates, and candidates make at least ``core_share`` of all
     the points in the disc around it (zeros beyond the grid): a binary dilation of the
     cores by the disc, evaluated only where there are candidates (False elsewhere)."""
     return _opening_zone_nb(np.ascontiguousarray(n_cand, np.float64), np.ascontiguousarray(n_all, np.float64),
-                            _disc_half_widths(r_cells) if r_cells >= 1 else np.zeros(1, np.int64), _CORE_SHARE)
+                            _disc_half_widths(r_cells) if r_cells >= 1 else np.zeros(1, np.int64), core_share)
 
 
 @numba.njit(cache=True, nogil=True)
@@ -477,7 +523,7 @@ def veg_class(hag: np.ndarray, params) -> np.ndarray:
                     np.where(hag < params.medium_veg_max, CLASS_MED_VEG, CLASS_HIGH_VEG)).astype(np.uint8)
 
 
-def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params) -> np.ndarray:
+def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params, thresholds=None) -> np.ndarray:
     """New classification of every point of ``chunk``: 6 building, 3/4/5 vegetation, others unchanged.
 
     ``height_above_ground`` (m, one value per point; NaN where unknown) decides which
@@ -487,12 +533,16 @@ def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params)
     classified; without it, every such point is classified from geometry (see the module
     docstring), and points below the threshold that the file put in 3–6 become 1
     (unclassified), since their class came from the vendor. ``params`` is a
-    :class:`workers.morphology.MorphologyParams`.
+    :class:`workers.morphology.MorphologyParams`; ``thresholds`` overrides
+    :data:`THRESHOLDS` (a dict, or a list of dicts: then one classification per dict,
+    from the same features).
     """
+    many = isinstance(thresholds, (list, tuple))
+    grid = list(thresholds) if many else [thresholds or {}]
     cls = np.asarray(chunk.classification, np.uint8).copy()
     n = len(cls)
     if n == 0:
-        return cls
+        return [cls.copy() for _ in grid] if many else cls
     hag = np.asarray(height_above_ground, np.float64)
     if hag.shape != (n,):
         raise ValueError(f"height_above_ground has shape {hag.shape}, the chunk {n} points")
@@ -508,7 +558,9 @@ def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params)
         cls[~elev & is_obj_cls & ~keep] = CLASS_UNCLASSIFIED
     todo = elev & ~trusted
     if not todo.any():
-        return cls
+        return [cls.copy() for _ in grid] if many else cls
+    th = [{**THRESHOLDS, **t} for t in grid]
+    max_multi = max(t["max_multi_share"] for t in th)
 
     E = np.nonzero(elev)[0]
     multi = (chunk.number_of_returns[E] > 1).astype(np.float64)
@@ -534,31 +586,36 @@ def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params)
         share_multi = np.where(se > 0, _box_sum(n_multi, rv) / se, 1.0)
     # the vote can only pass in cells with elevated points where multi-return pulses are few
     # enough: only the planarity of points within rv cells of such a cell can change anything
-    open_vote = (share_multi < _MAX_MULTI_SHARE) & (n_elev > 0)
+    open_vote = (share_multi < max_multi) & (n_elev > 0)
     matters = (_box_sum(open_vote, rv) > 0).ravel()[fE]
 
     # 1. features of one single-return point per feature cell (the nearest the cell's
     # centre), which stands for the cell's single-return points; all elevated points are
-    # neighbours. Cells none of whose single-return points matters are skipped.
+    # neighbours. Cells none of whose single-return points matters are skipped. The
+    # neighbourhood grows where the survey is sparse: the radius that holds about knn
+    # points at the density of the surrounding 5 x 5 cells (all points), between
+    # feature_radius and feature_radius_max.
     gf = tile / max(1, round(tile / _FEATURE_GRID))
     fc0, fr0 = math.floor(x0 / gf), math.floor(y0 / gf)
     FW, FH = math.floor(x1 / gf) - fc0 + 1, math.floor(y1 / gf) - fr0 + 1
-    ffE = np.clip(np.floor(y[E] / gf).astype(np.int64) - fr0, 0, FH - 1) * FW + np.clip(
-        np.floor(x[E] / gf).astype(np.int64) - fc0, 0, FW - 1)
+    ffE = _feature_cell(x[E], y[E], gf, fc0, fr0, FW, FH)
     wanted = np.bincount(ffE[single & matters], minlength=FW * FH) > 0
     rep = _cell_representatives(x[E], y[E], z[E], ffE, single & ~tb & wanted[ffE], gf, fc0, fr0, FW)
     ri = np.nonzero(rep)[0]
-    # neighbours can only come from the feature cells within feature_radius of a queried one
-    reach = int(math.ceil(params.feature_radius / gf)) + 1
+    n_all_f = np.bincount(_feature_cell(x[valid], y[valid], gf, fc0, fr0, FW, FH), minlength=FW * FH)
+    dens = _box_sum(n_all_f.reshape(FH, FW).astype(np.float64), _DENSITY_WINDOW).ravel() / (
+        (2 * _DENSITY_WINDOW + 1) * gf) ** 2
+    radii = np.clip(1.6 * np.sqrt(params.knn / (math.pi * np.maximum(dens[ffE[ri]], 1e-3))),
+                    params.feature_radius, max(params.feature_radius, params.feature_radius_max))
+    # neighbours can only come from the feature cells within the largest radius of a queried one
+    reach = int(math.ceil(float(radii.max(initial=params.feature_radius)) / gf)) + 1
     queried = np.zeros(FW * FH, np.float64)
     queried[ffE[ri]] = 1.0
     nb = np.nonzero((_box_sum(queried.reshape(FH, FW), reach) > 0).ravel()[ffE])[0]
     pos = np.full(len(E), -1, np.int64)
     pos[nb] = np.arange(len(nb))
-    f = _features(x[E[nb]], y[E[nb]], z[E[nb]], multi[nb], pos[ri], params.knn, params.feature_radius, _PLANE_TOL)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        curvature = f[:, 3] / (f[:, 1] + f[:, 2] + f[:, 3])
-    rep_planar = (f[:, 5] >= _MIN_INLIERS) & (curvature < _MAX_CURVATURE)  # NaN (< 3 neighbours): not planar
+    f = _features(x[E[nb]], y[E[nb]], z[E[nb]], multi[nb], pos[ri], params.knn, radii, _PLANE_TOL)
+    rep_planar = (f[:, 5] >= _MIN_INLIERS) & (f[:, 7] < _MAX_CURVATURE)  # NaN (< 3 neighbours): not planar
     cell_planar = np.zeros(FW * FH, bool)
     cell_planar[ffE[ri[rep_planar]]] = True
     planar = single & cell_planar[ffE]
@@ -568,21 +625,30 @@ def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params)
     n_planar = np.bincount(fE, weights=planar.astype(np.float64), minlength=W * H).reshape(H, W)
     with np.errstate(divide="ignore", invalid="ignore"):
         share_planar = np.where(se > 0, _box_sum(n_planar, rv) / se, 0.0)
-    cand_cell = (share_planar >= _MIN_PLANAR_SHARE) & (share_multi < _MAX_MULTI_SHARE)
-    cand = cand_cell.ravel()[fE] | (tb & (cls[E] == CLASS_BUILDING))
-    cand &= ~(tb & (cls[E] != CLASS_BUILDING))
-    n_cand = np.bincount(fE, weights=cand.astype(np.float64), minlength=W * H).reshape(H, W)
-    if params.opening_radius > 0:
-        bld = cand & _opening_zone(n_cand, n_all, params.opening_radius / g).ravel()[fE]
-    else:  # no opening
-        bld = cand.copy()
-    bld |= tb & (cls[E] == CLASS_BUILDING)
-
-    new = np.where(bld, CLASS_BUILDING, veg_class(hag[E], params)).astype(np.uint8)
+    veg = veg_class(hag[E], params)
     t = todo[E]
-    cls[E[t]] = new[t]
-    return cls
+    out = []
+    for thr in th:
+        cand_cell = (share_planar >= thr["min_planar_share"]) & (share_multi < thr["max_multi_share"])
+        cand = cand_cell.ravel()[fE] | (tb & (cls[E] == CLASS_BUILDING))
+        cand &= ~(tb & (cls[E] != CLASS_BUILDING))
+        n_cand = np.bincount(fE, weights=cand.astype(np.float64), minlength=W * H).reshape(H, W)
+        if params.opening_radius > 0:
+            bld = cand & _opening_zone(n_cand, n_all, params.opening_radius / g, thr["core_share"]).ravel()[fE]
+        else:  # no opening
+            bld = cand.copy()
+        bld |= tb & (cls[E] == CLASS_BUILDING)
+        new = np.where(bld, CLASS_BUILDING, veg).astype(np.uint8)
+        res = cls.copy()
+        res[E[t]] = new[t]
+        out.append(res)
+    return out if many else out[0]
 
+
+def _feature_cell(x, y, gf, fc0, fr0, FW, FH):
+    """Flat index of each point's feature cell (clipped to the grid)."""
+    return np.clip(np.floor(y / gf).astype(np.int64) - fr0, 0, FH - 1) * FW + np.clip(
+        np.floor(x / gf).astype(np.int64) - fc0, 0, FW - 1)
 
 
 def with_object_classes(chunk: PointChunk, height_above_ground: np.ndarray, params) -> PointChunk:

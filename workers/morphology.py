@@ -137,6 +137,9 @@ class MorphologyParams(BaseModel):
     knn: int = Field(12, ge=4, le=64, description="neighbours (at most) in the covariance features of a point")
     feature_radius: float = Field(1.5, gt=0, le=10, description="neighbours further than this (m, 3-D) are "
                                                                 "left out of a point's covariance features")
+    feature_radius_max: float = Field(2.5, gt=0, le=10, description="where the survey is too sparse to hold knn "
+                                                                    "points within feature_radius, the radius grows "
+                                                                    "up to this (m)")
     vote_radius: float = Field(2.0, gt=0, le=10, description="a point is a building candidate when enough of the "
                                                              "elevated points within this horizontal distance (m, "
                                                              "square window) are planar and single-return")
@@ -198,12 +201,13 @@ class MorphologyParams(BaseModel):
     def classify_radius(self) -> float:
         """How far (m) the class of a point depends on other points (:func:`workers.buildings.classify_objects`).
 
-        ``feature_radius`` m for covariance features, taken at one point per 1 m cell
-        (up to √2 m away), then ``vote_radius`` m for the vote and twice
-        ``opening_radius`` for the opening, each on a 0.5 m grid (0.5 m of
-        discretisation each).
+        Up to ``feature_radius_max`` m for covariance features (their radius depends on
+        the density of the 5 × 5 m around: 2.5 m), taken at one point per 1 m cell (up to
+        √2 m away), then ``vote_radius`` m for the vote and twice ``opening_radius`` for
+        the opening, each on a 0.5 m grid (0.5 m of discretisation each).
         """
-        return self.feature_radius + math.sqrt(2.0) + self.vote_radius + 2 * self.opening_radius + 1.0
+        feat = max(self.feature_radius, self.feature_radius_max, 2.5)
+        return feat + math.sqrt(2.0) + self.vote_radius + 2 * self.opening_radius + 1.0
 
     def neighbourhood(self, cell: float = 1.0) -> float:
         """Buffer (m) the stage needs around a tile, for a base raster cell of ``cell`` m.
