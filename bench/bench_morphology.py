@@ -85,7 +85,7 @@ def run(name, chunk, tile, mcell, cell, repeat):
     from pointmill.workers.pipeline import process_points
 
     p = MorphologyParams(cell=mcell, use_classes=False)
-    buffer = max(10.0, buffer_cells_needed(p) * cell)
+    buffer = max(10.0, buffer_cells_needed(p, cell) * cell)
     buffer = np.ceil(buffer / cell) * cell
     ctx = context(tile, cell, buffer)
     win = ctx.window

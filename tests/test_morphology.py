@@ -24,7 +24,7 @@ from pointmill.workers.morphology import (
 
 CELL = 0.5
 PARAMS = MorphologyParams()  # 100 m cells, 16 directions
-BUF = buffer_cells_needed(PARAMS) + 1  # cells
+BUF = buffer_cells_needed(PARAMS, CELL) + 1  # cells
 THETA = directions(PARAMS)
 
 
@@ -124,7 +124,7 @@ def test_params_defaults_and_validation():
     with pytest.raises(OptionError):
         MorphologyParams(cell=100.0).check_grid(tile=500.0, cell=0.3)
     MorphologyParams(cell=100.0).check_grid(tile=500.0, cell=0.5)
-    assert p.neighbourhood(0.5) >= buffer_cells_needed(p) * 0.5
+    assert p.neighbourhood(0.5) >= buffer_cells_needed(p, 0.5) * 0.5
     attrs = attributes(p)
     assert "clockwise from north" in attrs["wind_direction_convention"]
     assert attrs["directions_deg"][4] == 90.0

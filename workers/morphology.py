@@ -34,7 +34,7 @@ look along the wall. Counting edge faces turns the teeth into frontal area whene
 wind runs along a wall (+35 % for a wall 0.05 m from a row of centres). So walls are
 measured as fitted lines (:mod:`workers.walls`): the edges are linked into chains around
 each roof level, the chains cut at their corners, and each edge gets the line fitted to
-its wall within ``wall_fit_radius`` cells along the chain (on sub-pixel wall points when
+its wall within ``wall_fit_radius`` metres along the chain (on sub-pixel wall points when
 ``wall_offset``, the points' Voronoi signed distance, is given). An edge is then a piece
 of its wall of length L = nₑ·n̂ (nₑ its own normal, n̂ the fitted one: the teeth's faces,
 across the wall, have none), and at every corner the tip the raster cut off, between the
@@ -150,8 +150,9 @@ class MorphologyParams(BaseModel):
     # walls
     wall_step: float = Field(1.0, gt=0, description="a height jump (m) between neighbouring building pixels at "
                                                     "least this large is a wall; smaller ones are roof slope")
-    wall_fit_radius: int = Field(20, ge=4, le=40, description="cells of chain, on either side of a wall edge and "
-                                                               "never past a corner, that its wall line is fitted to")
+    wall_fit_radius: float = Field(10.0, gt=0, le=50, description="metres of wall chain, on either side of a wall "
+                                                                   "edge and never past a corner, that its wall line is "
+                                                                   "fitted to (at least 4 cells)")
     corner_angle: float = Field(40.0, ge=10, le=80, description="a wall chain turning by at least this many degrees "
                                                                "(sharpest within half a corner_span) is a corner")
     corner_span: int = Field(8, ge=3, le=20, description="cells of chain on either side of a vertex whose line fits "
@@ -218,7 +219,7 @@ class MorphologyParams(BaseModel):
         points there look :meth:`classify_radius` m further.
         Pass the job's base cell: the default (1 m) is the job default.
         """
-        return buffer_cells_needed(self) * cell + self.classify_radius()
+        return buffer_cells_needed(self, cell) * cell + self.classify_radius()
 
     def check_grid(self, tile: float, cell: float) -> None:
         """Raise :class:`OptionError` (``morphology.cell``) unless tile = k·morph cell = k·j·cell."""
@@ -232,11 +233,16 @@ class MorphologyParams(BaseModel):
                                                  f"the base cell ({cell} m)")
 
 
-def buffer_cells_needed(params: MorphologyParams) -> int:
-    """Base cells of buffer :func:`tile_morphology` needs around the tile: the walls' reach
-    along their chains, one more cell for the edges' pixels and the roof planes, and 3
-    for the building raster itself (:func:`workers.buildings.object_rasters`)."""
-    return reach(params.wall_fit_radius, params.corner_span) + 1 + 3
+def fit_cells(params: MorphologyParams, cell: float) -> int:
+    """``wall_fit_radius`` in base cells (at least 4)."""
+    return max(4, int(math.ceil(params.wall_fit_radius / cell - 1e-9)))
+
+
+def buffer_cells_needed(params: MorphologyParams, cell: float = 0.5) -> int:
+    """Base cells (of ``cell`` m) of buffer :func:`tile_morphology` needs around the tile:
+    the walls' reach along their chains, one more cell for the edges' pixels and the roof
+    planes, and 3 for the building raster itself (:func:`workers.buildings.object_rasters`)."""
+    return reach(fit_cells(params, cell), params.corner_span) + 1 + 3
 
 
 def directions(params: MorphologyParams) -> np.ndarray:
@@ -351,7 +357,7 @@ def tile_morphology(building_height: np.ndarray, veg_height: np.ndarray | None, 
         raise ValueError(f"wall_offset has shape {np.shape(wall_offset)}, building_height {h.shape}")
     b = int(buffer_cells)
     n = h.shape[0] - 2 * b
-    need = buffer_cells_needed(params)
+    need = buffer_cells_needed(params, cell)
     if b < need:
         raise OptionError("buffer", f"the morphology stage needs a buffer of at least {need} cells "
                                     f"({need * cell} m), got {b}")
@@ -403,7 +409,7 @@ def tile_morphology(building_height: np.ndarray, veg_height: np.ndarray | None, 
 
     # ---- walls: each piece's fitted length projected normal to the wind, once the wall drifts
     # across the wind by more than the raster resolves over the stretch it was fitted to
-    wl, wdh, gx_, gy_, flen, wr, wc = wall_pieces(h, params.wall_step, b, n, params.wall_fit_radius,
+    wl, wdh, gx_, gy_, flen, wr, wc = wall_pieces(h, params.wall_step, b, n, fit_cells(params, cell),
                                                   params.corner_span, params.corner_angle, wall_offset)
     gw = wv[:, 0:1] * gx_[None, :] + wv[:, 1:2] * gy_[None, :]  # (ndir, P): fitted normal · ŵ
     resolved = np.clip((gw * flen[None, :] - _DRIFT[0]) / (_DRIFT[1] - _DRIFT[0]), 0.0, 1.0)

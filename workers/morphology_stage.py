@@ -101,7 +101,7 @@ def morphology_layers(chunk: PointChunk, layers: dict[str, np.ndarray], ctx) -> 
 
     p = ctx.morphology_params
     win = ctx.window
-    bm = min(win.b, buffer_cells_needed(p))
+    bm = min(win.b, buffer_cells_needed(p, win.cell))
     sub_win = raster.RasterWindow(win.tile, win.cell, bm * win.cell)
     reach = bm * win.cell + p.classify_radius()
     x0, y0, x1, y1 = chunk.local_tile_bounds
