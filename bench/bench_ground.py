@@ -16,6 +16,14 @@ points, interpolated at the vendor's ground points: median and 95th percentile o
     python bench/bench_ground.py --methods smrf csf --sets default urban
     python bench/bench_ground.py --groups isprs --json results.json
     python bench/bench_ground.py --speed-only          # 1 M synthetic points per filter
+    python bench/bench_ground.py --loo                 # leave-one-out choice among methods/presets
+
+``--loo``: every vendor-classified file with class 2 (LOO_FILES: the ISPRS samples, IGN
+LiDAR HD, lasR/lidR/pyfor forests, PDAL/laspy samples; 30 files) is filtered, after the
+noise stage, with every method's defaults and presets; for each file left out, the set
+with the least mean relative total error (error / the best set's error on that file)
+over the other files is chosen and scored on it. Prints that table, with smrf's
+defaults and ``urban`` preset on each file for comparison.
 """
 from __future__ import annotations
 
@@ -32,13 +40,22 @@ import numpy as np
 
 os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core, also for the CSF reference package (OpenMP)
 
-DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
+DATA = Path(os.environ.get("POINTMILL_SHARED_DATA") or Path(__file__).resolve().parents[1].parent / "shared" / "data")
 GROUPS = {
     "isprs": ["isprs/samp12-utm.laz", "isprs/samp31-utm.laz", "isprs/samp52-utm.laz"],
     "ign": [f"ign/test_data_{a}_{b}_LA93_IGN69.laz" for a in (77050, 77055, 77060) for b in (627755, 627760)],
     "forest": ["lasr/bcts_1.laz", "lasr/bcts_2.laz", "lasr/bcts_3.laz", "lasr/bcts_4.laz", "lidr/Topography.laz"],
 }
 FOREST = {"forest"}
+DEFAULT_SETS = ["default", "urban", "rural", "forest", "steep"]
+LOO_FILES = GROUPS["isprs"] + GROUPS["ign"] + [
+    "ign/870000_6618000.subset.postValidation.laz", "ign/test_semis_2023_0299_6802_LA93_IGN69.laz",
+    "ign/test_semis_2023_0300_6802_LA93_IGN69.laz", "ign/Semis_2022_0906_6665_LA93_IGN69_ok.laz",
+    "ign/St_Barth_RGAF09_UTM20N_IGN_1988_SB_subset_100m.laz", "laspy/append-bug.laz",
+    "pdal/las_with_several_extra_byte_bloc.laz", "lasr/bcts_1.laz", "lasr/bcts_2.laz", "lasr/bcts_3.laz",
+    "lasr/bcts_4.laz", "lidr/Megaplot.laz", "lidr/MixedConifer.laz", "lidr/Topography.laz", "misc/pyfor_test.laz",
+    "misc/autzen_test.copc.laz", "pdal/autzen_trim.laz", "pdal/4_6_crop.las", "pdal/hexbin-crop.las",
+    "laspy/file_with_both_wkt_and_geotiff_vlrs.las", "pdal/sample_c.las"]
 PUBLISHED = {"samp12": (2.97, 3.15), "samp31": (1.61, 3.39), "samp52": (3.93, 4.45)}  # CSF paper, PDAL smrf
 
 
@@ -164,15 +181,90 @@ def speed(methods, n_target=1_000_000, density=10.0, out=sys.stdout):
         print(f"  {name:30s} {dt:7.2f} s   {len(x) / dt / 1e6:6.2f} M points/s", file=out)
 
 
+def loo(out=sys.stdout, methods=("smrf", "pmf", "csf", "ptin"), sets=None):
+    """Leave-one-out choice among the existing methods and presets over LOO_FILES (module docstring)."""
+    from pointmill.workers.ground import METHODS, classify_ground, resolve
+    from pointmill.workers.ground.evaluate import score
+    from pointmill.workers.noise import NoiseParams, classify_noise
+
+    resolve("smrf")
+    files = [f for f in LOO_FILES if (DATA / f).exists()]
+    if not files:
+        print(f"no sample data under {DATA}", file=out)
+        return []
+    data = {}
+    for f in files:
+        d = _load(DATA / f)
+        d["noise"] = classify_noise(d["x"], d["y"], d["z"], NoiseParams())
+        data[f] = d
+    cands = [(m, s) for m in methods for s in (sets or ["default", *sorted(METHODS[m].presets)])
+             if s == "default" or s in METHODS[m].presets]
+    err = np.zeros((len(cands), len(files), 4))
+    for ci, (m, s) in enumerate(cands):
+        params = resolve(m, None if s == "default" else s)
+        pts = secs = 0.0
+        for fi, f in enumerate(files):
+            d = data[f]
+            k = ~d["noise"]
+            t = time.perf_counter()
+            gm = np.zeros(len(d["x"]), bool)
+            gm[k] = classify_ground(d["x"][k], d["y"][k], d["z"][k], m, params, classification=d["cls"][k],
+                                    return_number=d["rn"][k], number_of_returns=d["nr"][k])
+            secs += time.perf_counter() - t
+            pts += k.sum()
+            sc = score(gm, d["cls"] == 2)
+            err[ci, fi] = (100 * sc.total, 100 * sc.type1, 100 * sc.type2, sc.kappa)
+        print(f"  {m}[{s}]: {pts / secs / 1e6:.2f} M points/s (filter only), mean total error "
+              f"{err[ci, :, 0].mean():.2f} %", file=out, flush=True)
+    rel = err[:, :, 0] / np.maximum(err[:, :, 0].min(axis=0), 1e-9)
+    names = [f"{m}[{s}]" for m, s in cands]
+    ref = {n: names.index(n) for n in ("smrf[default]", "smrf[urban]") if n in names}
+    print(f"\n== leave-one-out choice among {len(cands)} method/preset sets over {len(files)} files "
+          f"(total error %, kappa)", file=out)
+    head = f"  {'held-out file':52s} {'chosen':14s} {'T1 %':>6} {'T2 %':>6} {'tot %':>6} {'kappa':>6}"
+    head += "".join(f" {n + ' tot/kappa':>24s}" for n in ref)
+    print(head, file=out)
+    rows = []
+    for fi, f in enumerate(files):
+        others = np.ones(len(files), bool)
+        others[fi] = False
+        ci = int(np.argmin(rel[:, others].mean(axis=1)))
+        tot, t1, t2, ka = err[ci, fi]
+        line = f"  {f:52s} {names[ci]:14s} {t1:6.2f} {t2:6.2f} {tot:6.2f} {ka:6.3f}"
+        line += "".join(f" {err[j, fi, 0]:17.2f} {err[j, fi, 3]:6.3f}" for j in ref.values())
+        pub = PUBLISHED.get(Path(f).name.split("-")[0])
+        line += f"   (CSF paper {pub[0]:.2f})" if pub else ""
+        print(line, file=out)
+        rows.append(dict(file=f, chosen=names[ci], type1=t1, type2=t2, total=tot, kappa=ka,
+                         **{n: dict(total=err[j, fi, 0], kappa=err[j, fi, 3]) for n, j in ref.items()}))
+    for g, members in (("isprs", GROUPS["isprs"]), ("all", files)):
+        idx = [files.index(f) for f in members if f in files]
+        line = f"  {'mean ' + g:52s} {'':14s} {'':6s} {'':6s} {np.mean([rows[i]['total'] for i in idx]):6.2f} " \
+               f"{np.mean([rows[i]['kappa'] for i in idx]):6.3f}"
+        line += "".join(f" {err[j, idx, 0].mean():17.2f} {err[j, idx, 3].mean():6.3f}" for j in ref.values())
+        print(line, file=out)
+    ci = int(np.argmin(rel.mean(axis=1)))
+    order = np.argsort(rel.mean(axis=1))
+    print(f"  chosen with every file: {names[ci]}; mean relative error (1 = the best set on each file): "
+          + ", ".join(f"{names[j]} {rel[j].mean():.2f}" for j in order), file=out)
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--methods", nargs="+", default=["smrf", "pmf", "csf", "ptin"])
-    ap.add_argument("--sets", nargs="+", default=["default", "urban", "rural", "forest", "steep"])
+    ap.add_argument("--sets", nargs="+", default=DEFAULT_SETS)
     ap.add_argument("--groups", nargs="+", default=list(GROUPS), choices=list(GROUPS))
     ap.add_argument("--no-noise", action="store_true", help="skip the noise stage")
     ap.add_argument("--json", metavar="FILE", help="also write every row as JSON")
     ap.add_argument("--speed-only", action="store_true", help="only the 1 M point synthetic speed test")
+    ap.add_argument("--loo", action="store_true", help="leave-one-out choice among the methods' defaults and presets")
     a = ap.parse_args(argv)
+    if a.loo:
+        rows = loo(methods=a.methods, sets=None if a.sets == DEFAULT_SETS else a.sets)
+        if a.json:
+            Path(a.json).write_text(json.dumps(rows, indent=1))
+        return 0
     if a.speed_only:
         speed(a.methods)
         return 0
