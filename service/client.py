@@ -23,7 +23,9 @@ import httpx
 
 from pointmill.catalog.errors import PointmillError
 
-TERMINAL = ("succeeded", "partial", "failed", "cancelled")
+TERMINAL = ("succeeded", "succeeded_with_warnings", "partial", "failed", "cancelled")
+#: terminal states whose mosaic holds every tile ("succeeded_with_warnings": some input points left out)
+SUCCEEDED = ("succeeded", "succeeded_with_warnings")
 
 
 class APIError(PointmillError):
@@ -110,6 +112,16 @@ class JobStatus:
         return self.state in TERMINAL
 
     @property
+    def succeeded(self) -> bool:
+        """Every tile written (state ``succeeded`` or ``succeeded_with_warnings``)."""
+        return self.state in SUCCEEDED
+
+    @property
+    def warnings(self) -> bool:
+        """Ended ``succeeded_with_warnings``: some input points were left out (the report's ``lost_files``)."""
+        return self.state == "succeeded_with_warnings"
+
+    @property
     def progress(self) -> dict:
         return self.data.get("progress") or {}
 
@@ -177,37 +189,35 @@ class Job:
 
 
 class ProgressBar:
+    """A job's progress bar, drawn by the one progress display (:class:`service.progress.ProgressDisplay`)."""
+
     def __init__(self, stream, width: int = 30):
-        self.stream = stream
+        from .progress import ProgressDisplay
+
         self.width = width
-        self._tty = hasattr(stream, "isatty") and stream.isatty()
-        self._last = ""
+        self.display = ProgressDisplay(stream, interval=0.0, width=110)
 
     def render(self, st: JobStatus) -> str:
         p = st.progress
         total, done, failed = p.get("total"), p.get("done", 0), p.get("failed", 0)
-        frac = (done + failed) / total if total else 0.0
-        n = int(round(frac * self.width))
+        frac = p.get("fraction")  # running chunks counted by their stage (service.progress)
+        if not isinstance(frac, (int, float)):
+            frac = (done + failed) / total if total else 0.0
+        n = int(round(max(0.0, min(1.0, frac)) * self.width))
         bar = "#" * n + "-" * (self.width - n)
         eta = p.get("eta_s")
         eta_s = "--:--" if eta is None else f"{int(eta) // 60:02d}:{int(eta) % 60:02d}"
         fail = f" {failed} failed" if failed else ""
-        return (f"{st.id} [{bar}] {done}/{total if total is not None else '?'}{fail} "
+        stages = p.get("stages") or {}
+        running = (" (" + ", ".join(f"{k} {v}" if v > 1 else k for k, v in stages.items()) + ")") if stages else ""
+        return (f"{st.id} [{bar}] {done}/{total if total is not None else '?'}{fail}{running} "
                 f"{(p.get('points_per_s') or 0) / 1e6:.2f} Mpts/s left {eta_s} {st.state}")
 
     def update(self, st: JobStatus):
-        line = self.render(st)
-        if self._tty:
-            self.stream.write("\r" + line.ljust(110))
-        elif line != self._last:
-            self.stream.write(line + "\n")
-        self._last = line
-        self.stream.flush()
+        self.display.show(self.render(st), final=st.done)
 
     def close(self):
-        if self._tty:
-            self.stream.write("\n")
-            self.stream.flush()
+        self.display.close()
 
 
 class Client:

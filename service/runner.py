@@ -1,203 +1,40 @@
-"""The job runner: a thin Dask shell around :class:`service.machine.JobMachine`.
+"""The job driver: a thin Dask shell around :class:`service.machine.JobMachine`.
 
-``run_job`` starts a LocalCluster (one single-threaded worker process per core) unless it
-is given a client or a scheduler address, then streams the job's chunks through it: at
-most ``max_in_flight`` futures exist at any time, tasks are pulled from the prepared job's
-iterator only as slots free up, and each completion is fed back to the machine as an
-event. A chunk is recorded ``done`` in the ledger only after its task has returned, and
-the task returns only after it has written its tile.
-
-Resuming: chunks that the ledger already holds as done (or empty) with the same input
-fingerprint are skipped without being submitted; their attempt counts stay as they were.
+:func:`run_job` streams a prepared job's chunks through a Dask client (at most a window of
+futures in flight, tasks pulled from the plan only as slots free up), feeds each completion
+back to the machine as an event, and records the ledger: a chunk is ``done`` only after its
+task returned, which is only after its tile was written. Chunks the ledger already holds as
+complete with the same input fingerprint are skipped (resume). Attempts that Dask reruns by
+itself after a worker died are counted (:class:`_AttemptTracker`); a client that lost its
+scheduler ends the job ``failed`` (:class:`_SchedulerWatch`). Jobs normally start from
+:func:`pointmill.service.jobs.run`, which also stores the report.
 """
 from __future__ import annotations
 
 import contextlib
 import logging
-import os
-import sys
 import threading
 import time
-import traceback
 import uuid
 from collections import Counter, deque
-from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Iterator
 
-from pointmill.catalog.errors import PointmillError
+from pointmill.errors import ClusterError
 
-from .errors import ClusterError
+from .cluster import connect, default_window
 from .machine import (Abort, Cancel, CancelChunks, ChunkDone, ChunkFailed, ChunkState, FinishJob, Halt,
                       JobMachine, JobState, MarkChunk, RequestTasks, Resize, Retry, RetryPolicy, Shutdown,
                       Start, Submit, TasksFed, Tick)
+from .outcome import execute_chunk, result_fields
+from .progress import Progress
+from .report import MAX_REPORTED_FAILURES, MAX_REPORTED_LOST, MAX_REPORTED_WARNINGS, JobReport
 from .store import Ledger, MemoryLedger
 
 log = logging.getLogger(__name__)
 
-MAX_REPORTED_FAILURES = 1000
-MAX_REPORTED_WARNINGS = 1000
 _FEED_BATCH = 512  # tasks pulled (and looked up in the ledger) at a time
 
 
-# -- progress ---------------------------------------------------------------------------
-@dataclass
-class Progress:
-    """A snapshot of a running job, handed to the ``progress`` callable."""
-
-    state: str
-    total: int | None
-    done: int  # complete: computed now, empty, or already done before this run
-    failed: int
-    running: int
-    retrying: int
-    skipped: int
-    points: int
-    elapsed: float
-    points_per_s: float
-    chunks_per_s: float
-    eta_s: float | None
-
-    def to_dict(self) -> dict:
-        return asdict(self)
-
-    def line(self) -> str:
-        total = "?" if self.total is None else str(self.total)
-        pct = f" {100.0 * (self.done + self.failed) / self.total:5.1f}%" if self.total else ""
-        eta = "--:--" if self.eta_s is None else _hms(self.eta_s)
-        fail = f", {self.failed} failed" if self.failed else ""
-        retry = f", {self.retrying} retrying" if self.retrying else ""
-        return (f"chunks {self.done}/{total}{pct}{fail}{retry} | {self.points_per_s / 1e6:6.2f} Mpts/s"
-                f" | elapsed {_hms(self.elapsed)} | left {eta}")
-
-
-def _hms(s: float) -> str:
-    s = int(round(max(0.0, s)))
-    h, rem = divmod(s, 3600)
-    m, sec = divmod(rem, 60)
-    return f"{h}:{m:02d}:{sec:02d}" if h else f"{m:02d}:{sec:02d}"
-
-
-class ConsoleProgress:
-    """Prints progress lines: rewritten in place on a terminal, one line every
-    ``interval`` seconds otherwise (logs, CI)."""
-
-    def __init__(self, stream=None, interval: float = 5.0):
-        self.stream = stream or sys.stderr
-        self.interval = interval
-        self._last = -1e9
-        self._tty = hasattr(self.stream, "isatty") and self.stream.isatty()
-
-    def __call__(self, p: Progress) -> None:
-        final = JobState(p.state).terminal
-        now = time.monotonic()
-        if self._tty:
-            self.stream.write("\r" + p.line().ljust(100) + ("\n" if final else ""))
-            self.stream.flush()
-        elif final or now - self._last >= self.interval:
-            self._last = now
-            self.stream.write(p.line() + "\n")
-            self.stream.flush()
-
-
-# -- report -----------------------------------------------------------------------------
-@dataclass
-class JobReport:
-    state: JobState
-    error: str | None
-    total: int
-    done: int  # computed in this run and not empty
-    empty: int
-    skipped: int  # already done before this run (resume)
-    failed: int
-    points: int
-    elapsed: float
-    points_per_s: float
-    retries: int
-    failures: list[dict] = field(default_factory=list)  # key, error, type, attempts, worker, file
-    skipped_files: list[dict] = field(default_factory=list)  # chunk, path, reason
-    warnings: list[dict] = field(default_factory=list)  # chunk, message
-    timings: dict[str, float] = field(default_factory=dict)  # summed over chunks, per stage
-    workers: dict[str, int] = field(default_factory=dict)  # chunks computed per worker
-    extras: dict[str, Any] = field(default_factory=dict)  # from the prepared job
-
-    @property
-    def complete(self) -> int:
-        return self.done + self.empty + self.skipped
-
-    def to_dict(self) -> dict:
-        d = asdict(self)
-        d["state"] = self.state.value
-        return d
-
-    @classmethod
-    def from_dict(cls, d: dict) -> "JobReport":
-        d = dict(d)
-        d["state"] = JobState(d["state"])
-        return cls(**d)
-
-
-# -- what runs on the worker ---------------------------------------------------------------
-NON_RETRYABLE = (PointmillError, ValueError, TypeError, KeyError, IndexError, AttributeError,
-                 ZeroDivisionError, NotImplementedError, AssertionError)
-
-
-def is_retryable(exc: BaseException) -> bool:
-    """Transient failures (I/O, memory, lost workers, timeouts) are retried; deterministic
-    ones (a corrupt file, a bad option, a bug) are not. An exception may decide for itself
-    with a ``retryable`` attribute."""
-    flag = getattr(exc, "retryable", None)
-    if isinstance(flag, bool):
-        return flag
-    return not isinstance(exc, NON_RETRYABLE)
-
-
-def _worker_address() -> str | None:
-    try:
-        from distributed import get_worker
-
-        return get_worker().address
-    except Exception:  # not on a worker (tests calling directly)
-        return None
-
-
-def execute_chunk(chunk_fn: Callable, task, context) -> dict:
-    """Run one chunk on a worker and report the outcome as plain data.
-
-    Exceptions are caught here, on the worker, and turned into strings: exception types
-    with custom constructors do not always survive pickling back to the client, and the
-    retry decision needs the exception object itself.
-    """
-    t0 = time.perf_counter()
-    worker = _worker_address()
-    try:
-        result = chunk_fn(task, context)
-    except Exception as exc:  # noqa: BLE001 - every failure becomes a ledger entry
-        return {
-            "ok": False, "worker": worker, "seconds": time.perf_counter() - t0,
-            "error": f"{type(exc).__name__}: {exc}", "error_type": type(exc).__name__,
-            "retryable": is_retryable(exc), "path": getattr(exc, "path", None),
-            "traceback": traceback.format_exc(limit=20),
-        }
-    return {"ok": True, "worker": worker, "seconds": time.perf_counter() - t0, "result": result}
-
-
-def _result_fields(result) -> dict:
-    def get(name, default):
-        if isinstance(result, dict):
-            return result.get(name, default)
-        return getattr(result, name, default)
-
-    return {
-        "points": int(get("points", 0) or 0),
-        "seconds": get("seconds", None),
-        "status": get("status", "done"),
-        "timings": dict(get("timings", {}) or {}),
-        "warnings": list(get("warnings", []) or []),
-        "skipped_files": list(get("skipped_files", []) or []),
-    }
-
-
-# -- the driver ---------------------------------------------------------------------------
 def _identity(x):
     return x
 
@@ -207,29 +44,9 @@ def _input_paths(task, limit: int = 20) -> list[str]:
     return [str(getattr(f, "path", f)) for f in list(files)[:limit]]
 
 
-def default_window(client) -> int:
-    try:
-        threads = sum(client.nthreads().values())
-    except Exception:  # noqa: BLE001
-        threads = 0
-    return max(2, 2 * threads)
-
-
-def make_local_cluster(n_workers: int | None = None, **kwargs):
-    """One single-threaded worker process per core (the pipeline is numpy-bound)."""
-    from distributed import LocalCluster
-
-    opts = dict(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
-                dashboard_address=None,
-                # no dashboard, and the scheduler's small HTTP server on a free port, not 8787
-                scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"})
-    opts.update(kwargs)
-    return LocalCluster(**opts)
-
-
 class _Driver:
     def __init__(self, *, prepared, client, ledger: Ledger, chunk_fn, machine: JobMachine, progress,
-                 cancel, stop, progress_interval, clock, resize):
+                 cancel, stop, progress_interval, clock, resize, scheduler_grace: float = 10.0):
         self.prepared = prepared
         self.client = client
         self.ledger = ledger
@@ -259,6 +76,15 @@ class _Driver:
         self.t0 = clock()
         self.points_now = 0
         self.chunks_now = 0
+        self.lost_read: dict[tuple[str, str], dict] = {}  # (path, kind) -> lost_files entry (read stage)
+        self.attempts = _AttemptTracker(client, f"pointmill-{self.token}-")
+        self.watch = _SchedulerWatch(client, scheduler_grace, clock)
+        # stage events from the workers (workers/events.py): chunk key -> stage, points read
+        self.events_topic: str | None = f"pointmill-progress-{self.token}"
+        self.live_stage: dict[str, str] = {}
+        self.live_read: dict[str, int] = {}
+        self.live_lock = threading.Lock()  # on_event runs on the client's event loop thread
+        self.points_read_done = 0
 
     # -- main loop ------------------------------------------------------------------------
     def run(self):
@@ -270,6 +96,39 @@ class _Driver:
         self.ctx = self.client.submit(_identity, self.prepared.context, key=f"pointmill-context-{self.token}",
                                       pure=False)
         self.ac = as_completed([], with_results=True, raise_errors=False)
+        self._subscribe()
+        try:
+            self._loop()
+        finally:
+            self._unsubscribe()
+
+    def _subscribe(self):
+        try:
+            self.client.subscribe_topic(self.events_topic, self.on_event)
+        except Exception:  # noqa: BLE001 - progress by whole chunks only
+            self.events_topic = None
+
+    def _unsubscribe(self):
+        if self.events_topic is not None:
+            try:
+                self.client.unsubscribe_topic(self.events_topic)
+            except Exception:  # noqa: BLE001
+                pass
+
+    def on_event(self, event):
+        """A stage event of a chunk in flight (called on the client's event loop thread)."""
+        msg = event[1] if isinstance(event, (tuple, list)) and len(event) == 2 else event
+        if not isinstance(msg, dict):
+            return
+        key = msg.get("key")
+        if key not in self.futures:
+            return  # finished, cancelled or from an earlier attempt
+        with self.live_lock:
+            self.live_stage[key] = str(msg.get("stage"))
+            if isinstance(msg.get("points"), int):
+                self.live_read[key] = msg["points"]
+
+    def _loop(self):
         last_progress = -1e9
         last_resize = self.clock()
         self.apply(self.m.handle(Start(self.clock())))
@@ -280,6 +139,13 @@ class _Driver:
             if self.stop is not None and self.stop.is_set():
                 self.apply(self.m.handle(Shutdown(self.clock())))
                 break
+            gone = self.watch.check()
+            if gone is not None:  # the scheduler went away: stop now, the ledger resumes later
+                raise ClusterError(gone)
+            if self.watch.disconnected:  # its futures were cancelled; wait for it (within the grace)
+                time.sleep(0.2)
+                continue
+            self.count_lost_attempts()
             now = self.clock()
             deadline = self.m.next_deadline()
             timeout = 0.2 if deadline is None else min(0.2, max(0.0, deadline - now))
@@ -309,7 +175,9 @@ class _Driver:
 
     # -- events from Dask ---------------------------------------------------------------------
     def on_completed(self, future, result):
+        self.count_lost_attempts()  # a worker's death is reported before the attempt that replaced it ends
         key = self.by_future.pop(future.key, None)
+        self.attempts.forget(future.key)
         if key is None or self.futures.get(key) is not future:
             return  # cancelled or superseded
         del self.futures[key]
@@ -325,9 +193,11 @@ class _Driver:
                        "error_type": "CancelledError", "retryable": True, "path": None}
         self.outcomes[key] = outcome
         if outcome["ok"]:
-            f = _result_fields(outcome["result"])
+            f = result_fields(outcome["result"])
             outcome["fields"] = f
-            self.apply(self.m.handle(ChunkDone(key, now, f["points"], empty=f["status"] == "empty")))
+            warned = len({e.get("path") for e in f["lost"]}) + len(f["skipped_files"])  # input points left out
+            self.apply(self.m.handle(ChunkDone(key, now, f["points"], empty=f["status"] == "empty",
+                                               warnings=warned)))
         else:
             self.apply(self.m.handle(ChunkFailed(key, now, outcome["error"], bool(outcome["retryable"]))))
 
@@ -352,7 +222,7 @@ class _Driver:
                 futs = [self.futures.pop(k) for k in a.keys if k in self.futures]
                 for f in futs:
                     self.by_future.pop(f.key, None)
-                if futs:
+                if futs and self.client.status == "running":  # a lost scheduler cancelled them already
                     self.client.cancel(futs)
             elif isinstance(a, FinishJob):
                 self.final = a
@@ -388,7 +258,10 @@ class _Driver:
     def submit(self, a: Submit):
         task = self.tasks[a.key]
         self.ledger.start(a.key, getattr(task, "fingerprint", None))
-        fut = self.client.submit(execute_chunk, self.chunk_fn, task, self.ctx,
+        with self.live_lock:
+            self.live_stage.pop(a.key, None)
+            self.live_read.pop(a.key, None)
+        fut = self.client.submit(execute_announced, self.chunk_fn, task, self.ctx, self.events_topic,
                                  key=f"pointmill-{self.token}-{a.key}-{a.attempt}", pure=False, retries=0)
         self.futures[a.key] = fut
         self.by_future[fut.key] = a.key
@@ -396,7 +269,11 @@ class _Driver:
 
     def mark(self, a: MarkChunk):
         o = self.outcomes.pop(a.key, {})
+        with self.live_lock:
+            self.live_stage.pop(a.key, None)
+            read = self.live_read.pop(a.key, 0)
         if a.state in (ChunkState.DONE, ChunkState.EMPTY):
+            self.points_read_done += read
             f = o.get("fields", {})
             self.ledger.finish(a.key, a.state, worker=o.get("worker"), points=f.get("points", 0),
                                seconds=f.get("seconds") or o.get("seconds"), timings=f.get("timings"))
@@ -412,7 +289,12 @@ class _Driver:
             for item in f.get("skipped_files", []):
                 path, reason = (item if isinstance(item, (tuple, list)) else (item, ""))
                 self.skipped_files.append({"chunk": a.key, "path": str(path), "reason": str(reason)})
+                self.record_lost(a.key, {"path": path, "kind": "skipped", "points": 0,
+                                         "reason": f"left out of the chunk: {reason}"})
+            for e in f.get("lost", []):
+                self.record_lost(a.key, e)
         elif a.state is ChunkState.FAILED:
+            self.reset_tile(a.key)
             self.ledger.finish(a.key, a.state, worker=o.get("worker"), seconds=o.get("seconds"), error=a.error)
             self.chunks_now += 1
             if len(self.failures) < MAX_REPORTED_FAILURES:
@@ -427,42 +309,255 @@ class _Driver:
 
     # -- reporting -------------------------------------------------------------------------
     def snapshot(self) -> Progress:
+        from .progress import stage_fractions
+
         c = self.m.counts()
         elapsed = max(1e-9, self.clock() - self.t0)
         cps = self.chunks_now / elapsed
-        remaining = None if c.total is None else max(0, c.total - c.finished)
+        with self.live_lock:
+            live = {k: s for k, s in self.live_stage.items() if k in self.futures}
+            reading = sum(v for k, v in self.live_read.items() if k in self.futures)
+        starts = stage_fractions(self.timings)
+        partial = sum(starts.get(s, 0.0) for s in live.values())  # running chunks, by their stage
+        remaining = None if c.total is None else max(0.0, c.total - c.finished - partial)
+        worked = self.chunks_now + partial  # chunks' worth of work done by this run
         eta = None
-        if remaining is not None and (cps > 0 or remaining == 0):
-            eta = remaining / cps if remaining else 0.0
+        if remaining is not None and (worked > 0 or remaining == 0):
+            eta = remaining * elapsed / worked if remaining else 0.0
+        fraction = None
+        if c.total:
+            fraction = min(1.0, (c.finished + partial) / c.total)
+        points_read = self.points_read_done + reading
         return Progress(state=self.m.state.value, total=c.total, done=c.complete, failed=c.failed,
                         running=c.running, retrying=c.retrying, skipped=c.skipped, points=c.points,
-                        elapsed=elapsed, points_per_s=c.points / elapsed, chunks_per_s=cps, eta_s=eta)
+                        elapsed=elapsed, points_per_s=c.points / elapsed, chunks_per_s=cps, eta_s=eta,
+                        stages=dict(Counter(live.values())), points_read=points_read, fraction=fraction)
 
     def report(self) -> JobReport:
         c = self.m.counts()
         elapsed = self.clock() - self.t0
         state = self.final.state if self.final else self.m.state
         error = self.final.error if self.final else self.m.error
+        lost_files = [dict(e) for e in (getattr(self.prepared, "lost_files", None) or [])]
+        lost_files += list(self.lost_read.values())
+        if state is JobState.SUCCEEDED_WITH_WARNINGS:
+            if lost_files:
+                first = lost_files[0]
+                error = (f"every tile was written, but {len(lost_files)} input file(s) lost points, e.g. "
+                         f"{first.get('path')}: {first.get('reason')}")
         return JobReport(state=state, error=error, total=c.total or 0, done=c.done, empty=c.empty,
                          skipped=c.skipped, failed=c.failed, points=c.points, elapsed=elapsed,
-                         points_per_s=c.points / elapsed if elapsed > 0 else 0.0, retries=c.retries,
-                         failures=self.failures, skipped_files=self.skipped_files, warnings=self.warnings,
+                         points_per_s=c.points / elapsed if elapsed > 0 else 0.0,
+                         retries=c.retries + self.attempts.lost, failures=self.failures,
+                         skipped_files=self.skipped_files, warnings=self.warnings,
                          timings=dict(self.timings), workers=dict(self.workers),
-                         extras=dict(getattr(self.prepared, "report_extras", {}) or {}))
+                         extras=dict(getattr(self.prepared, "report_extras", {}) or {}),
+                         lost_files=lost_files[:MAX_REPORTED_LOST], lost_attempts=self.attempts.lost,
+                         lost_seconds=round(self.attempts.lost_seconds, 3))
+
+    # -- attempts lost with workers, points lost in reading ------------------------------------------
+    def count_lost_attempts(self) -> None:
+        """Attempts that a dead worker took with it (Dask ran them again elsewhere): one more attempt each
+        in the ledger and the report."""
+        for fkey, _seconds in self.attempts.drain():
+            key = self.by_future.get(fkey)
+            if key is not None:
+                log.warning("chunk %s: its worker died while running it; Dask runs it again", key)
+                self.ledger.start(key, getattr(self.tasks.get(key), "fingerprint", None))
+
+    def reset_tile(self, key: str) -> None:
+        """A chunk failed for good: its tile goes back to nodata in every layer (an attempt killed
+        halfway through its write left some layers written)."""
+        clear = getattr(self.prepared, "clear_tile", None)
+        if clear is None:
+            return
+        try:
+            clear(key)
+        except Exception as exc:  # noqa: BLE001 - recorded failed anyway; a resume rewrites it
+            log.warning("chunk %s failed, and its tile could not be reset to nodata: %s", key, exc)
+
+    def record_lost(self, chunk: str, e: dict) -> None:
+        k = (str(e.get("path")), str(e.get("kind")))
+        cur = self.lost_read.get(k)
+        if cur is None:
+            if len(self.lost_read) >= MAX_REPORTED_LOST:
+                return
+            self.lost_read[k] = {"path": k[0], "stage": "read", "kind": k[1], "points": int(e.get("points", 0)),
+                                 "reason": str(e.get("reason", "")), "chunks": 1, "first_chunk": chunk}
+        else:
+            cur["chunks"] += 1
+            if int(e.get("points", 0)) > cur["points"]:
+                cur["points"], cur["reason"] = int(e.get("points", 0)), str(e.get("reason", ""))
+
+
+ATTEMPT_TOPIC = "pointmill-attempt"
+
+
+def execute_announced(chunk_fn, task, context, events: str | None = None) -> dict:
+    """:func:`~service.outcome.execute_chunk`, after telling the scheduler (an event on
+    :data:`ATTEMPT_TOPIC`) that this worker starts this task: the driver counts an attempt lost
+    when the worker dies before the task ends, which Dask itself retries without a trace."""
+    try:
+        from distributed import get_worker
+        from distributed.utils import sync
+
+        w = get_worker()
+        msg = {"key": str(w.get_current_task()), "worker": w.address}
+    except Exception:  # noqa: BLE001 - not on a worker (tests calling directly): nothing to count
+        return execute_chunk(chunk_fn, task, context, events)
+    try:  # a round trip, so that the scheduler has it even if this process dies the next instant
+        sync(w.loop, w.scheduler.log_event, topic=ATTEMPT_TOPIC, msg=msg, callback_timeout=10)
+    except Exception:  # noqa: BLE001 - an old scheduler: the batched stream (may lose an instant death)
+        w.log_event(ATTEMPT_TOPIC, msg)
+    return execute_chunk(chunk_fn, task, context, events)
+
+
+class _EventHub:
+    """One Dask event subscription per client and topic, shared by every driver on that client
+    (``Client.subscribe_topic`` keeps a single handler per topic)."""
+
+    _lock = threading.Lock()
+    _listeners: dict[tuple[str, str], list] = {}
+
+    @classmethod
+    def listen(cls, client, topic: str, fn) -> None:
+        key = (client.id, topic)
+        with cls._lock:
+            fns = cls._listeners.setdefault(key, [])
+            fns.append(fn)
+            if len(fns) == 1:
+                client.subscribe_topic(topic, lambda event, key=key: cls._dispatch(key, event))
+
+    @classmethod
+    def unlisten(cls, client, topic: str, fn) -> None:
+        key = (client.id, topic)
+        with cls._lock:
+            fns = cls._listeners.get(key, [])
+            if fn in fns:
+                fns.remove(fn)
+            if not fns:
+                cls._listeners.pop(key, None)
+                with contextlib.suppress(Exception):
+                    client.unsubscribe_topic(topic)
+
+    @classmethod
+    def _dispatch(cls, key, event) -> None:
+        with cls._lock:
+            fns = list(cls._listeners.get(key, ()))
+        for fn in fns:
+            fn(event)
+
+
+class _AttemptTracker:
+    """Counts the attempts lost with dead workers: a task that announced its start on a worker
+    (:func:`execute_announced`) and was still processing there when the scheduler removed it.
+    Events are queued on the client's thread and drained on the driver's."""
+
+    def __init__(self, client, prefix: str):
+        self.client = client
+        self.prefix = prefix
+        self.events: deque = deque()
+        self.started: dict[str, dict[str, float]] = {}  # future key -> worker -> start (scheduler clock)
+        self.lost = 0
+        self.lost_seconds = 0.0
+        self._on_start = lambda ev: self.events.append(("start", ev))
+        self._on_all = lambda ev: self.events.append(("all", ev))
+        self.subscribed = False
+        try:
+            _EventHub.listen(client, ATTEMPT_TOPIC, self._on_start)
+            _EventHub.listen(client, "all", self._on_all)
+            self.subscribed = True
+        except Exception:  # noqa: BLE001 - a client without events (a test double): nothing is counted
+            log.debug("no Dask events: attempts lost with workers are not counted", exc_info=True)
+
+    def drain(self) -> list[tuple[str, float]]:
+        """(future key, seconds it had run) of each attempt lost since the last call."""
+        out = []
+        while self.events:
+            kind, (ts, msg) = self.events.popleft()
+            if not isinstance(msg, dict):
+                continue
+            if kind == "start":
+                key = str(msg.get("key", ""))
+                if key.startswith(self.prefix):
+                    self.started.setdefault(key, {})[str(msg.get("worker"))] = float(ts)
+            elif msg.get("action") == "remove-worker" and not msg.get("expected"):
+                worker = str(msg.get("worker"))
+                for key in msg.get("processing-tasks") or ():
+                    t0 = self.started.get(str(key), {}).pop(worker, None)
+                    if t0 is not None:
+                        self.lost += 1
+                        self.lost_seconds += max(0.0, float(ts) - t0)
+                        out.append((str(key), max(0.0, float(ts) - t0)))
+        return out
+
+    def forget(self, future_key: str) -> None:
+        self.started.pop(future_key, None)
+
+    def close(self) -> None:
+        if self.subscribed:
+            _EventHub.unlisten(self.client, ATTEMPT_TOPIC, self._on_start)
+            _EventHub.unlisten(self.client, "all", self._on_all)
+            self.subscribed = False
+
+
+class _SchedulerWatch:
+    """Whether the client still has its scheduler. Dask cancels every future when the connection
+    drops and closes the client when it cannot reconnect; the job stops after ``grace`` seconds
+    without a scheduler (or at once when the client closed)."""
+
+    def __init__(self, client, grace: float, clock):
+        self.client = client
+        self.grace = float(grace)
+        self.clock = clock
+        self.since: float | None = None
+        self.lost = False
+
+    @property
+    def disconnected(self) -> bool:
+        return self.since is not None
+
+    def check(self) -> str | None:
+        """None while the scheduler is there (or within the grace); else why the job must stop."""
+        status = str(getattr(self.client, "status", "running"))
+        if status in ("running", "newly-created"):
+            self.since = None
+            return None
+        now = self.clock()
+        if self.since is None:
+            self.since = now
+            log.warning("lost the Dask scheduler %s (client %s); waiting up to %.0f s", self._address(), status,
+                        self.grace)
+        if status in ("closing", "closed") or now - self.since >= self.grace:
+            self.lost = True
+            return (f"lost the Dask scheduler {self._address()}: the client is {status} after "
+                    f"{now - self.since:.0f} s without it; chunks in flight were not recorded as done and are "
+                    f"computed when the job is resumed (mode = 'resume')")
+        return None
+
+    def _address(self) -> str:
+        try:
+            return str(self.client.scheduler.address)
+        except Exception:  # noqa: BLE001
+            return "?"
 
 
 def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, ledger: Ledger | None = None,
             progress: Callable[[Progress], None] | None = None, cancel: threading.Event | None = None,
             stop: threading.Event | None = None, max_in_flight: int | None = None, max_attempts: int = 3,
             policy: RetryPolicy | None = None, chunk_fn: Callable | None = None, n_workers: int | None = None,
-            progress_interval: float = 0.5, clock: Callable[[], float] = time.monotonic) -> JobReport:
+            progress_interval: float = 0.5, clock: Callable[[], float] = time.monotonic,
+            scheduler_grace: float = 10.0) -> JobReport:
     """Run one job to its end on Dask and return its report.
 
     ``prepared`` defaults to ``service.job.prepare_job(spec)`` and ``chunk_fn`` to
     ``workers.pipeline.run_chunk``. With neither ``client`` nor ``scheduler`` a LocalCluster
     of ``n_workers`` (default: one per core) single-threaded processes is started and closed.
     ``cancel`` ends the job as ``cancelled``; ``stop`` halts it without a final state (the
-    report's state stays ``running``) so that it can be resumed from ``ledger``.
+    report's state stays ``running``) so that it can be resumed from ``ledger``. When the client
+    loses its scheduler for ``scheduler_grace`` seconds (or closes), the job ends ``failed`` with a
+    :class:`~pointmill.errors.ClusterError` naming the scheduler; chunks in flight are recorded
+    cancelled, so the ledger resumes them later.
     """
     if prepared is None:
         from .job import prepare_job
@@ -476,26 +571,17 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
 
     from .lock import output_lock
 
-    own_cluster = own_client = None
     with output_lock(getattr(spec, "output", None)), contextlib.ExitStack() as cleanup:
         if client is None:
-            from distributed import Client
-
-            try:
-                if scheduler is None:
-                    own_cluster = cleanup.enter_context(make_local_cluster(n_workers))
-                    own_client = cleanup.enter_context(Client(own_cluster))
-                else:
-                    own_client = cleanup.enter_context(Client(scheduler, timeout="30s"))
-            except OSError as exc:
-                raise ClusterError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: {exc}") from exc
-            client = own_client
+            client = connect(cleanup, scheduler, n_workers)
         window = max_in_flight or default_window(client)
         total = getattr(prepared, "total", None)
-        machine = JobMachine(window=window, policy=policy, total=total)
+        machine = JobMachine(window=window, policy=policy, total=total,
+                             warnings=len(getattr(prepared, "lost_files", None) or []))
         drv = _Driver(prepared=prepared, client=client, ledger=ledger, chunk_fn=chunk_fn, machine=machine,
                       progress=progress, cancel=cancel, stop=stop, progress_interval=progress_interval,
-                      clock=clock, resize=max_in_flight is None)
+                      clock=clock, resize=max_in_flight is None, scheduler_grace=scheduler_grace)
+        cleanup.callback(drv.attempts.close)
         try:
             drv.run()
         except Exception as exc:  # the task stream or the cluster failed: the job fails, in-flight work stops
@@ -506,4 +592,14 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
                 except Exception:  # noqa: BLE001 - the cluster may be gone; the state is decided anyway
                     log.exception("while aborting")
                     drv.final = FinishJob(JobState.FAILED, f"{type(exc).__name__}: {exc}")
-        return drv.report()
+        report = drv.report()
+        if drv.watch.lost:  # nothing more can run on this client: the overviews wait for the resumed job
+            return report
+        finish = getattr(prepared, "finish", None)  # the mosaic's overviews, after every tile is written
+        if finish is not None and report.state.wrote_mosaic:
+            try:
+                report.extras["overviews"] = finish(client)
+            except Exception as exc:  # noqa: BLE001 - the tiles are written; the job fails naming the step
+                log.exception("overviews failed")
+                report.state, report.error = JobState.FAILED, f"overviews: {type(exc).__name__}: {exc}"
+        return report

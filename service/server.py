@@ -2,7 +2,7 @@
 
 :class:`Service` owns the store and one Dask client shared by its jobs. Job runner threads
 (``concurrent_jobs`` of them) claim queued jobs and run them with
-:func:`service.runner.run_job`, writing the ledger as chunks finish. On start, jobs left
+:func:`pointmill.service.jobs.run`, writing the ledger as chunks finish. On start, jobs left
 ``running`` by a previous process (it crashed or was killed) are resumed first: chunks the
 ledger holds as done are not recomputed. A clean shutdown halts running jobs without
 ending them, so they too resume on the next start.
@@ -16,7 +16,7 @@ import threading
 import time
 from typing import Callable
 
-from .errors import ServiceError
+from pointmill.errors import ServiceError
 from .machine import JobState, RetryPolicy
 from .schedules import Scheduler, ScheduleSpec
 from .spec import JobSpec, SpecError
@@ -25,45 +25,88 @@ from .store import JobRecord, Store, open_store
 log = logging.getLogger(__name__)
 
 
-def check_against_catalog(spec: JobSpec) -> None:
+def check_against_catalog(spec: JobSpec, limits=None) -> None:
     """Cheap checks that need the catalogue (run at submission, before any work).
 
-    Raises :class:`SpecError` naming ``catalog`` (missing, unreadable) or ``area`` (outside
-    every usable file of the catalogue). The full planning happens when the job runs.
+    Raises :class:`SpecError` naming ``catalog`` (missing, not a pointmill catalogue,
+    unreadable), ``area`` (outside every usable file of the catalogue, or with no area: the
+    catalogue's extent over ``limits``) or ``tile`` (a chunk would read more points than
+    ``limits`` allow, from the files' point densities). The full planning happens when the
+    job runs.
     """
-    from pyproj import Transformer
+    import sqlite3
 
     from pointmill.catalog.db import Catalog
-    from pointmill.catalog.errors import CatalogError
+    from pointmill.errors import CatalogError
 
     try:
         cat = Catalog(spec.catalog, readonly=True)
     except CatalogError as exc:
         raise SpecError([("catalog", str(exc))]) from None
-    except Exception as exc:  # noqa: BLE001 - not an SQLite file, permissions...
-        raise SpecError([("catalog", f"cannot open catalogue {spec.catalog}: {exc}")]) from None
+    except Exception as exc:  # noqa: BLE001 - permissions...
+        raise SpecError([("catalog", f"cannot open catalogue {spec.catalog}: {type(exc).__name__}")]) from None
     try:
-        if spec.area is None:
-            if not any(True for _ in cat.files("ok")):
-                raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
-            return
-        if isinstance(spec.area, list):
-            bbox, crs = spec.area, spec.crs
-        else:
-            from shapely.geometry import shape
-
-            bbox = shape(spec.area).bounds
-            crs = spec.area.get("crs") if isinstance(spec.area.get("crs"), str) else spec.crs
-        try:
-            tr = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
-            lonlat = tr.transform_bounds(*bbox, densify_pts=21)
-        except Exception as exc:  # noqa: BLE001
-            raise SpecError([("area", f"cannot place the area {list(bbox)} ({crs}) on the globe: {exc}")]) from None
-        if not cat.query_lonlat(lonlat):
-            raise SpecError([("area", f"the area {list(map(float, bbox))} lies outside every usable file of the "
-                                      f"catalogue {spec.catalog}")])
+        _check_catalog(cat, spec, limits)
+    except sqlite3.DatabaseError as exc:  # not SQLite, or SQLite without the catalogue's tables
+        raise SpecError([("catalog", f"{spec.catalog} is not a pointmill catalogue ({exc}); make one with "
+                                     f"'pointmill catalog scan'")]) from None
     finally:
         cat.close()
+
+
+def _check_catalog(cat, spec: JobSpec, limits) -> None:
+    import numpy as np
+
+    from pointmill.catalog.plan import catalog_extent, file_boxes_in
+    from pointmill.errors import CatalogError
+
+    from .area import job_area
+
+    area = job_area(spec)
+    if area is None:
+        if not any(True for _ in cat.files("ok")):
+            raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
+        if spec.mode != "incremental":  # files far apart, a mostly empty area: a 422 listing the groups
+            from pointmill.catalog.grid import TileGrid
+
+            from .preflight import check_data_extent
+
+            check_data_extent(cat, spec, TileGrid(spec.tile, spec.cell))
+        if limits is not None:
+            from pointmill.catalog.crs import misplaced_files
+
+            try:
+                bbox = catalog_extent(cat, spec.crs, misplaced_files(cat, spec.crs))
+            except CatalogError as exc:
+                raise SpecError([("catalog", str(exc))]) from None
+            errors = limits.check_extent(bbox, spec.tile, spec.cell, field="catalog")
+            if errors:
+                raise SpecError(errors)
+        ids = None
+    else:
+        ids = cat.query_lonlat(area.lonlat_bounds())
+        if not ids:
+            raise SpecError([("area", f"the area {list(map(float, area.bbox))} lies outside every usable file of the "
+                                      f"catalogue {spec.catalog}")])
+    if limits is None:
+        return
+    # the densest file, spread evenly over its box, over one buffered chunk
+    records = [r for r in (cat.files("ok") if ids is None else (cat.get(i) for i in ids)) if r.point_count]
+    if not records:
+        return
+    boxes = file_boxes_in(records, spec.crs)
+    area = (boxes[:, 2] - boxes[:, 0]) * (boxes[:, 3] - boxes[:, 1])
+    counts = np.array([r.point_count for r in records], np.float64)
+    ok = np.isfinite(area) & (area > 0)
+    if not ok.any():
+        return
+    density = np.where(ok, counts / np.where(ok, area, 1.0), 0.0)
+    k = int(np.argmax(density))
+    side = spec.tile + 2 * spec.effective_buffer()
+    points = min(float(density[k]) * side * side, float(counts.sum()))
+    errors = limits.check_points(points, f"{density[k]:.1f} points/m² in {records[k].path}")
+    if errors:
+        raise SpecError(errors)
 
 
 class Service:
@@ -74,13 +117,15 @@ class Service:
 
         self.settings = settings
         self.store = store if store is not None else open_store(settings.store)
-        self.auth = Authenticator(settings.all_tokens())
+        self.auth = Authenticator(settings.tokens, settings.tokens_file)  # the file is read again when it changes
+        self.roots = settings.roots()
+        self.limits = settings.limits
         self._client = client
         self._own_cluster = None
         self._client_lock = threading.Lock()
         self.clock = clock
-        self.checker = checker if checker is not None else check_against_catalog
-        self.prepare = prepare
+        self.checker = checker if checker is not None else (lambda spec: check_against_catalog(spec, self.limits))
+        self.prepare = prepare if prepare is not None else self.prepare_confined
         self.chunk_fn = chunk_fn
         self._cancel: dict[str, threading.Event] = {}
         self._lock = threading.Lock()
@@ -94,11 +139,28 @@ class Service:
 
     # -- submissions -------------------------------------------------------------------------
     def validate(self, data: dict) -> JobSpec:
+        """The spec, its paths resolved and confined to the roots, within the limits, its ``mode``
+        fit for what is at the output, checked against its catalogue; or SpecError."""
+        from .modes import check_mode
+
         if not isinstance(data, dict):
             raise SpecError([("<body>", "a job spec is a JSON object")])
         spec = JobSpec.parse(data)
+        spec = self.roots.confine_spec(spec)  # before anything opens a path
+        spec.check_limits(self.limits)
+        check_mode(spec)
         self.checker(spec)
         return spec
+
+    def prepare_confined(self, spec: JobSpec):
+        """:func:`service.job.prepare_job` under the service's roots and limits: the paths are
+        checked again (a symlink may have changed since the submission), and so is every file
+        of the plan, before anything is written."""
+        from .job import prepare_job
+
+        spec = self.roots.confine_spec(spec)
+        return prepare_job(spec, limits=self.limits,
+                           check_files=lambda paths: self.roots.check_files(paths, "catalog"))
 
     def submit(self, data: dict, *, owner: str | None = None, schedule: str | None = None) -> JobRecord:
         spec = self.validate(data)
@@ -123,7 +185,15 @@ class Service:
             res = scan(cat, paths, assume_crs=assume_crs)
         log.info("rescanned %s into %s: %s", paths, catalog_path, res)
 
-    def cancel(self, job_id: str) -> JobRecord:
+    def cancel(self, job_id: str, by=None) -> JobRecord:
+        """Cancel a job; ``by`` (a :class:`~service.auth.Principal`) must own it or hold ``admin``."""
+        if by is not None and "admin" not in by.scopes:
+            owner = self.store.get_job(job_id).owner
+            if owner != by.name:
+                from .errors import ScopeError
+
+                raise ScopeError(f"job {job_id} belongs to {owner or 'nobody'!r}; only its owner or a token "
+                                 f"with the 'admin' scope can cancel it")
         job = self.store.request_cancel(job_id)
         with self._lock:
             ev = self._cancel.get(job_id)
@@ -134,18 +204,38 @@ class Service:
     # -- Dask ----------------------------------------------------------------------------------
     def dask_client(self):
         with self._client_lock:
+            if self._client is not None and self._own_cluster is None and self._client.status != "running":
+                # the scheduler went away (a job failed on it): the next job connects again
+                log.warning("the Dask client of %s is %s; connecting again", self.settings.scheduler,
+                            self._client.status)
+                try:
+                    self._client.close(timeout=5)
+                except Exception:  # noqa: BLE001 - it is gone either way
+                    pass
+                self._client = None
             if self._client is None:
                 from distributed import Client
 
-                from .runner import make_local_cluster
+                from .cluster import make_local_cluster
 
                 if self.settings.scheduler:
                     self._client = Client(self.settings.scheduler, timeout="30s")
                 else:
-                    self._own_cluster = make_local_cluster(self.settings.n_workers)
+                    self._own_cluster = make_local_cluster(self.settings.n_workers, **self.cluster_options())
                     self._client = Client(self._own_cluster)
                     log.info("LocalCluster at %s", self._own_cluster.scheduler_address)
             return self._client
+
+    def cluster_options(self) -> dict:
+        """LocalCluster options: the scheduler and workers on the loopback; the dashboard (only with
+        ``dashboard = true``) on the service's own address, else no HTTP server beyond the loopback."""
+        s = self.settings
+        host = s.host or "127.0.0.1"
+        if s.dashboard:
+            addr = f"[{host}]:{s.dashboard_port}" if ":" in host else f"{host}:{s.dashboard_port}"
+            return {"host": "127.0.0.1", "dashboard_address": addr, "scheduler_kwargs": {"dashboard": True}}
+        return {"host": "127.0.0.1", "dashboard_address": None,
+                "scheduler_kwargs": {"dashboard": False, "dashboard_address": "127.0.0.1:0"}}
 
     # -- running ---------------------------------------------------------------------------------
     def start(self) -> None:
@@ -167,8 +257,31 @@ class Service:
         if self.scheduler.schedules:
             t = threading.Thread(target=self.scheduler.run, args=(self._stop,), name="pointmill-scheduler",
                                  daemon=True)
+            self.scheduler.thread = t
             t.start()
             self._threads.append(t)
+
+    def health(self) -> dict:
+        """Liveness of the parts that must not die silently: the job runner threads and the
+        scheduler thread (with each schedule's last and next run). ``status`` is ``ok`` only when
+        every started part is alive; otherwise ``degraded``, with the ``problems`` named. A
+        schedule whose last fire failed is listed under ``warnings``."""
+        problems = []
+        runners = [t for t in self._threads if t.name.startswith("pointmill-runner-")]
+        alive = sum(t.is_alive() for t in runners)
+        if self.started and alive < self.settings.concurrent_jobs:
+            problems.append(f"{self.settings.concurrent_jobs - alive} of {self.settings.concurrent_jobs} job runner "
+                            f"thread(s) died")
+        sched = self.scheduler.health()
+        if self.started and not sched["ok"]:
+            problems.append("the scheduler thread is dead: no schedule fires" if not sched["thread_alive"]
+                            else "the scheduler thread has not ticked for a while")
+        # a schedule whose last fire failed is a warning: the service itself is fine
+        warnings = [f"schedule {d['name']}: {d['error']}" for d in sched["schedules"] if d.get("error")]
+        return {"status": "degraded" if problems else "ok", "running": self.started, "problems": problems,
+                "warnings": warnings,
+                "runners": {"alive": alive, "expected": self.settings.concurrent_jobs if self.started else 0},
+                "scheduler": sched}
 
     def _warm_up(self) -> None:
         try:
@@ -192,12 +305,16 @@ class Service:
 
     def _next_job(self) -> JobRecord | None:
         with self._lock:
-            while self._resume:
-                jid = self._resume.pop(0)
-                job = self.store.claim(jid)
-                if job is not None:
-                    return job
-            return self.store.claim()
+            job = None
+            while self._resume and job is None:
+                job = self.store.claim(self._resume.pop(0))
+            if job is None:
+                job = self.store.claim()
+        if job is not None and job.runs > 1 and (job.spec or {}).get("mode") in ("full", "replace"):
+            # a job picked up again after a crash or a halt finishes the mosaic it started: its
+            # tiles already done are kept (a 'replace' must not delete its own work)
+            job.spec = {**job.spec, "mode": "resume"}
+        return job
 
     def _runner_loop(self) -> None:
         while not self._stop.is_set():
@@ -220,8 +337,12 @@ class Service:
                     pass
 
     def run_one(self, job: JobRecord) -> JobState:
-        """Run (or resume) one claimed job to its end; returns the state it was left in."""
-        from .runner import run_job
+        """Run (or resume) one claimed job to its end; returns the state it was left in.
+
+        The job goes through :func:`pointmill.service.jobs.run`, the path every job takes, so its
+        report lands in the mosaic (``pointmill:report``, with the job id) as well as in the store.
+        """
+        from . import jobs
 
         cancel = threading.Event()
         with self._lock:
@@ -241,16 +362,15 @@ class Service:
                 return JobState.FAILED
             log.info("job %s: %d chunks (run %d)", job.id, prepared.total, job.runs)
             s = self.settings
-            report = run_job(spec, prepared=prepared, client=self.dask_client(), ledger=self.store.ledger(job.id),
-                             progress=self._progress_writer(job.id, cancel), cancel=cancel, stop=self._stop,
-                             max_in_flight=s.max_in_flight,
-                             policy=RetryPolicy(max_attempts=s.max_attempts, base_delay=s.retry_delay),
-                             chunk_fn=self.chunk_fn, progress_interval=1.0)
+            report = jobs.run(spec, prepared=prepared, job_id=job.id, client=self.dask_client(),
+                              ledger=self.store.ledger(job.id), progress=self._progress_writer(job.id, cancel),
+                              cancel=cancel, stop=self._stop, max_in_flight=s.max_in_flight,
+                              policy=RetryPolicy(max_attempts=s.max_attempts, base_delay=s.retry_delay),
+                              chunk_fn=self.chunk_fn, progress_interval=1.0)
             if report.state is JobState.RUNNING:  # halted by stop(): resumed on the next start
                 log.info("job %s halted; it resumes on the next start", job.id)
                 return JobState.RUNNING
-            d = report.to_dict()
-            d["job_id"] = job.id
+            d = jobs.report_dict(report, job.id)
             self.store.set_progress(job.id, self._progress_dict(report))
             self.store.set_state(job.id, report.state, error=report.error, report=d)
             log.info("job %s %s", job.id, report.state.value)

@@ -1,9 +1,10 @@
 """The durable store of jobs and of each job's per-chunk ledger: the interface, its records,
-and an in-memory double for unit tests. The SQLite backend lives in :mod:`service.sqlstore`
-(all SQL is there); a PostgreSQL backend would implement the same two classes.
+and an in-memory double for unit tests. The SQLite backend lives in :mod:`service.sqlstore`,
+the PostgreSQL one in :mod:`service.pgstore` (each holds all of its SQL).
 
-A job is ``queued`` → ``running`` → one of ``succeeded``, ``partial``, ``failed``,
-``cancelled``. Two jobs that are queued or running at the same time may not write the
+A job is ``queued`` → ``running`` → one of ``succeeded``, ``succeeded_with_warnings`` (every
+tile written, some input points left out: see the report's ``lost_files``), ``partial``,
+``failed``, ``cancelled``. Two jobs that are queued or running at the same time may not write the
 same output: :meth:`Store.create_job` and :meth:`Store.claim` refuse with
 :class:`~service.errors.OutputBusyError`.
 
@@ -30,8 +31,8 @@ ACTIVE = (JobState.QUEUED, JobState.RUNNING)
 # allowed state changes; anything else is a JobStateError
 TRANSITIONS: dict[JobState, set[JobState]] = {
     JobState.QUEUED: {JobState.RUNNING, JobState.CANCELLED, JobState.FAILED},
-    JobState.RUNNING: {JobState.SUCCEEDED, JobState.PARTIAL, JobState.FAILED, JobState.CANCELLED,
-                       JobState.QUEUED},
+    JobState.RUNNING: {JobState.SUCCEEDED, JobState.SUCCEEDED_WITH_WARNINGS, JobState.PARTIAL, JobState.FAILED,
+                       JobState.CANCELLED, JobState.QUEUED},
 }
 
 
@@ -336,14 +337,19 @@ class MemoryStore(Store):
 
 
 def open_store(url: str | Path | None) -> Store:
-    """``None`` or ``":memory:"`` → MemoryStore; a path or ``sqlite:///path`` → SQLiteStore."""
+    """``None`` or ``":memory:"`` → MemoryStore; a path or ``sqlite:///path`` → SQLiteStore;
+    ``postgresql://...`` (or ``postgres://``) → PostgresStore."""
     if url is None or str(url) == ":memory:":
         return MemoryStore()
     s = str(url)
+    if s.startswith(("postgresql://", "postgres://")):
+        from .pgstore import PostgresStore
+
+        return PostgresStore(s)
     if s.startswith("sqlite:///"):
         s = s[len("sqlite:///"):]
     elif "://" in s:
-        raise ValueError(f"unsupported store URL {url!r} (only SQLite for now)")
+        raise ValueError(f"unsupported store URL {url!r} (a SQLite path, sqlite:///PATH or postgresql://...)")
     from .sqlstore import SQLiteStore
 
     return SQLiteStore(s)

@@ -24,6 +24,8 @@ try:  # tests/ is a package
 except ModuleNotFoundError:  # tests/ on sys.path (rootdir-less runs)
     from test_runner import FakePrepared, fake_chunk, tasks_for
 
+pytestmark = pytest.mark.cluster  # every test runs on the module's in-process Dask cluster
+
 TOKEN = "pm_client_tests_token_0123456789abcdefghijklm"
 READER = "pm_client_tests_reader_0123456789abcdefghijk"
 
@@ -44,6 +46,8 @@ def fake_prepare(spec):
     n, _, sleep = (spec.name or "4").partition(":")
     out = Path(spec.output)
     out.mkdir(parents=True, exist_ok=True)
+    # looks like a mosaic to the mode checks: writing into it again needs mode = resume or replace
+    (out / "zarr.json").write_text('{"zarr_format": 3, "node_type": "group", "attributes": {"pointmill:layout": {}}}')
     if spec.name == "broken":
         raise RuntimeError("catalogue is corrupt")
     return FakePrepared(tasks_for(int(n), sleep=float(sleep or 0)), out)
@@ -52,12 +56,14 @@ def fake_prepare(spec):
 def make_service(tmp_path, dask_client, **kw):
     s = load_settings(None, store=str(tmp_path / "svc.sqlite"), poll_interval=0.05, retry_delay=0.05,
                       tokens=[{"name": "alice", "hash": hash_token(TOKEN), "scopes": ["read", "submit"]},
-                              {"name": "bob", "hash": hash_token(READER), "scopes": ["read"]}], **kw)
+                              {"name": "bob", "hash": hash_token(READER), "scopes": ["read"]}],
+                      input_roots=[str(tmp_path)], output_roots=[str(tmp_path)], **kw)
     return Service(s, client=dask_client, checker=lambda spec: None, prepare=fake_prepare, chunk_fn=fake_chunk)
 
 
-def spec(tmp_path, name="4", out="out.zarr"):
-    return {"catalog": "/unused.sqlite", "output": str(tmp_path / out), "crs": "EPSG:25832", "name": name}
+def spec(tmp_path, name="4", out="out.zarr", **kw):
+    return {"catalog": str(tmp_path / "unused.sqlite"), "output": str(tmp_path / out), "crs": "EPSG:25832",
+            "name": name, **kw}
 
 
 @pytest.fixture
@@ -131,8 +137,10 @@ def test_cancel_a_running_job(running, tmp_path):
     assert 1 <= len(done) < 40
     for ch in done:  # the chunks written before the cancel are intact
         assert np.all(np.load(tmp_path / "out.zarr" / f"{ch['key']}.npy") == float(ch["fingerprint"][2:]))
-    # the output is free again
-    assert c.submit(spec(tmp_path, "1")).wait(poll=0.05, timeout=30).state == "succeeded"
+    # the output is free again (and, now that it exists, writing into it takes an explicit mode)
+    with pytest.raises(SpecRejected, match="mode = 'full' writes a new one only"):
+        c.submit(spec(tmp_path, "1"))
+    assert c.submit(spec(tmp_path, "1", mode="resume")).wait(poll=0.05, timeout=30).state == "succeeded"
 
 
 def test_a_job_that_cannot_be_prepared_fails_with_its_error(running, tmp_path):
@@ -193,3 +201,40 @@ def test_store_shared_across_service_instances_refuses_same_output(tmp_path, das
 
     with pytest.raises(OutputBusyError):
         other.submit(spec(tmp_path, "1"))
+
+
+def test_served_job_stores_its_report_in_the_mosaic(tmp_path, dask_client):
+    """The service runs jobs through the one job path (pointmill.service.jobs.run): a served job's
+    mosaic carries the report the store holds, job id included."""
+    import zarr
+
+    from pointmill.catalog.db import Catalog
+    from pointmill.catalog.scan import scan
+    from pointmill.testing.synthetic import write_scene
+
+    area = [500000.0, 5700000.0, 500040.0, 5700040.0]
+    write_scene(tmp_path / "laz", seed=5, bounds=tuple(area), density=4, tile=40)
+    with Catalog(tmp_path / "cat.sqlite") as cat:
+        scan(cat, [tmp_path / "laz"])
+    s = load_settings(None, store=str(tmp_path / "svc.sqlite"), poll_interval=0.05, retry_delay=0.05,
+                      input_roots=[str(tmp_path)], output_roots=[str(tmp_path)])
+    svc = Service(s, client=dask_client, checker=lambda spec: None)  # the real prepare_job and run_chunk
+    job = svc.submit({"catalog": str(tmp_path / "cat.sqlite"), "output": str(tmp_path / "served.zarr"),
+                      "crs": "EPSG:25832", "area": area, "tile": 20.0, "cell": 1.0, "buffer": 10.0, "allow_seams": True})
+    claimed = svc.store.claim(job.id)
+    assert svc.run_one(claimed) is JobState.SUCCEEDED
+    stored = svc.store.get_job(job.id).report
+    attr = zarr.open_group(str(tmp_path / "served.zarr"), mode="r").attrs["pointmill:report"]
+    assert attr["job_id"] == job.id and attr["state"] == "succeeded" and attr["done"] == 4
+    assert attr["points"] == stored["points"] > 0 and attr["extras"]["layout"] == stored["extras"]["layout"]
+
+
+def test_job_status_knows_succeeded_with_warnings():
+    from pointmill.service.client import TERMINAL, JobStatus
+
+    w = JobStatus("j", "succeeded_with_warnings", {"error": "every tile was written, but 1 input file(s) lost points"})
+    assert w.done and w.succeeded and w.warnings and "lost points" in w.error
+    assert JobStatus("j", "succeeded").succeeded and not JobStatus("j", "succeeded").warnings
+    assert not JobStatus("j", "partial").succeeded and JobStatus("j", "partial").done
+    assert not JobStatus("j", "running").done
+    assert set(TERMINAL) == {s.value for s in JobState if s.terminal}

@@ -28,7 +28,8 @@ LAYERS = ("dsm", "dtm", "chm", "dtm_filled")
 
 def _spec(db, out, area, **kw) -> JobSpec:
     return JobSpec.parse({"catalog": str(db), "output": str(out), "crs": "EPSG:25832", "area": list(area),
-                          "tile": TILE, "cell": 1.0, "buffer": BUFFER, **kw})
+                          "tile": TILE, "cell": 1.0, "buffer": BUFFER,
+                          "allow_seams": True, **kw})
 
 
 def _subset(pts: dict, m: np.ndarray) -> dict:
@@ -63,12 +64,21 @@ def _tiles_meeting(extents, area) -> set[tuple[int, int]]:
 
 
 def _mosaic(path) -> dict[str, np.ndarray]:
+    """Every layer at every level: an incremental job must leave the overviews equal to a full rebuild."""
+    from pointmill.workers.mosaic import Mosaic
+
     g = zarr.open_group(str(path), mode="r")
-    return {k: np.asarray(g[k][...]) for k in LAYERS}
+    out = {k: np.asarray(g[k][...]) for k in LAYERS}
+    m = Mosaic.open(path)
+    for k in LAYERS:
+        for lv in m.levels(k)[1:]:
+            out[f"{k}@{lv.level}"] = m.read(k, lv.level, masked=False).data
+    return out
 
 
 def _assert_equal(a: dict, b: dict):
-    for k in LAYERS:
+    assert a.keys() == b.keys()
+    for k in a:
         assert a[k].shape == b[k].shape, k
         assert np.array_equal(a[k], b[k], equal_nan=True), \
             f"{k}: {int((~((a[k] == b[k]) | (np.isnan(a[k]) & np.isnan(b[k])))).sum())} cells differ"
@@ -83,7 +93,7 @@ def _plan_keys(capsys, job_toml, since) -> list[str]:
 
 def _job_toml(path, spec: JobSpec):
     d = spec.model_dump(mode="json", exclude_none=True)
-    keep = ("catalog", "output", "crs", "area", "tile", "cell", "buffer")
+    keep = ("catalog", "output", "crs", "area", "tile", "cell", "buffer", "allow_seams")
     path.write_text("".join(f"{k} = {json.dumps(d[k])}\n" for k in keep))
     return path
 
@@ -147,6 +157,7 @@ def test_two_changed_one_added_recomputes_exactly_the_affected_chunks(tmp_path, 
     assert sorted(r.key for r in results) == expected_keys
     got = _mosaic(out)
     assert not np.array_equal(got["dsm"], before["dsm"], equal_nan=True)  # the update did change cells
+    assert "dsm@2" in got and not np.array_equal(got["dsm@2"], before["dsm@2"], equal_nan=True)  # and overviews
 
     # a full rebuild from scratch on the new files: a new catalogue, a new mosaic
     db2 = tmp_path / "fresh.sqlite"
@@ -225,7 +236,8 @@ def test_incremental_keeps_the_mosaic_layout_and_options(tmp_path):
     assert [f for f, _ in e.value.errors] == ["buffer"]
     # without an explicit area the catalogue's extent may have grown: the mosaic's layout is kept
     spec = JobSpec.parse({"catalog": str(db), "output": str(out), "crs": "EPSG:25832", "tile": TILE, "cell": 1.0,
-                          "buffer": BUFFER, "mode": "incremental", "changed_since": 0})
+                          "buffer": BUFFER, "allow_seams": True,
+                          "mode": "incremental", "changed_since": 0})
     p = prepare_job(spec, create_output=False)
     assert (p.layout.ti0, p.layout.tj0, p.layout.ti1, p.layout.tj1) == (9996, 113999, 9997, 113999)
     assert {t.key for t in p.tasks()} == {"t_9996_113999", "t_9997_113999"}

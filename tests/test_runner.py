@@ -16,7 +16,10 @@ import pytest
 from pointmill.catalog.errors import UnreadableFileError
 from pointmill.service import runner as runner_mod
 from pointmill.service.machine import ChunkState, JobState, RetryPolicy
-from pointmill.service.runner import ConsoleProgress, Progress, execute_chunk, is_retryable, run_job
+from pointmill.service.outcome import execute_chunk
+from pointmill.service.progress import Progress, ProgressDisplay
+from pointmill.service.retry import is_retryable
+from pointmill.service.runner import run_job
 from pointmill.service.store import MemoryLedger
 
 
@@ -30,6 +33,8 @@ class FakeTask:
     sleep: float = 0.0
     empty: bool = False
     crash: int = 0  # the first `crash` executions kill the worker process (like a native abort)
+    skip: str | None = None  # an input file the chunk left out (reported in skipped_files)
+    warn: str | None = None  # a chunk warning
 
 
 @dataclass(frozen=True)
@@ -67,8 +72,8 @@ def fake_chunk(task: FakeTask, ctx: FakeContext) -> FakeResult:
     with open(out / f"{task.key}.spans", "a") as f:
         f.write(f"{t0} {time.time()}\n")
     return FakeResult(task.key, 0 if task.empty else 16, time.time() - t0, "empty" if task.empty else "done",
-                      {"read": 0.01, "dtm": 0.02}, ["few ground points"] if task.value == 3 else [],
-                      [("/data/x.laz", "no CRS")] if task.value == 4 else [])
+                      {"read": 0.01, "dtm": 0.02}, [task.warn] if task.warn else [],
+                      [(task.skip, "no CRS")] if task.skip else [])
 
 
 class FakePrepared:
@@ -111,11 +116,20 @@ def run(prepared, client, spec=None, **kw):
     return run_job(spec, prepared=prepared, client=client, chunk_fn=fake_chunk, **kw)
 
 
+@pytest.mark.cluster
 def test_all_chunks_written_and_recorded(client, tmp_path):
+    from dataclasses import replace
+
     tasks = tasks_for(12)
+    tasks[3] = replace(tasks[3], warn="few ground points")
+    tasks[4] = replace(tasks[4], skip="/data/x.laz")
     led = MemoryLedger()
     rep = run(FakePrepared(tasks, tmp_path), client, ledger=led, max_in_flight=3)
-    assert rep.state is JobState.SUCCEEDED and rep.error is None
+    # one chunk left a file out: every tile is written, but not plainly "succeeded"
+    assert rep.state is JobState.SUCCEEDED_WITH_WARNINGS
+    assert rep.error.startswith("every tile was written, but 1 input file(s) lost points, e.g. /data/x.laz")
+    assert rep.lost_files == [{"path": "/data/x.laz", "stage": "read", "kind": "skipped", "points": 0,
+                               "reason": "left out of the chunk: no CRS", "chunks": 1, "first_chunk": tasks[4].key}]
     assert (rep.total, rep.done, rep.failed, rep.skipped, rep.points) == (12, 12, 0, 0, 192)
     for t in tasks:
         assert np.all(np.load(tmp_path / f"{t.key}.npy") == t.value)
@@ -130,9 +144,10 @@ def test_all_chunks_written_and_recorded(client, tmp_path):
     assert rep.skipped_files == [{"chunk": tasks[4].key, "path": "/data/x.laz", "reason": "no CRS"}]
     assert rep.extras == {"transform_ops": ["noop"]}
     d = rep.to_dict()
-    assert d["state"] == "succeeded" and type(rep).from_dict(d) == rep
+    assert d["state"] == "succeeded_with_warnings" and type(rep).from_dict(d) == rep
 
 
+@pytest.mark.cluster
 def test_in_flight_is_bounded_on_the_workers(client, tmp_path):
     tasks = tasks_for(10, sleep=0.15)
     rep = run(FakePrepared(tasks, tmp_path), client, max_in_flight=2)  # the cluster has 4 threads
@@ -150,6 +165,7 @@ def test_in_flight_is_bounded_on_the_workers(client, tmp_path):
     assert peak == 2
 
 
+@pytest.mark.cluster
 def test_tasks_are_pulled_as_a_bounded_stream(client, tmp_path, monkeypatch):
     monkeypatch.setattr(runner_mod, "_FEED_BATCH", 8)
     prep = FakePrepared(tasks_for(120), tmp_path)
@@ -165,6 +181,7 @@ def test_tasks_are_pulled_as_a_bounded_stream(client, tmp_path, monkeypatch):
     assert len(gap) > 10
 
 
+@pytest.mark.cluster
 def test_retryable_failure_is_retried_with_backoff(client, tmp_path):
     tasks = tasks_for(4)
     tasks[1] = FakeTask(tasks[1].key, "fpx", 42.0, fail=2)
@@ -178,6 +195,7 @@ def test_retryable_failure_is_retried_with_backoff(client, tmp_path):
     assert np.all(np.load(tmp_path / f"{tasks[1].key}.npy") == 42.0)
 
 
+@pytest.mark.cluster
 def test_exhausted_retries_end_partial_with_the_error(client, tmp_path):
     tasks = tasks_for(5)
     tasks[2] = FakeTask(tasks[2].key, "fpy", 7.0, fail=99)
@@ -192,6 +210,7 @@ def test_exhausted_retries_end_partial_with_the_error(client, tmp_path):
     assert not (tmp_path / f"{tasks[2].key}.npy").exists()
 
 
+@pytest.mark.cluster
 def test_unreadable_file_fails_at_once_and_names_the_file(client, tmp_path):
     tasks = tasks_for(6)
     tasks[0] = FakeTask(tasks[0].key, "fpz", 0.0, fatal="/data/broken.laz")
@@ -204,12 +223,14 @@ def test_unreadable_file_fails_at_once_and_names_the_file(client, tmp_path):
         assert np.all(np.load(tmp_path / f"{t.key}.npy") == t.value)
 
 
+@pytest.mark.cluster
 def test_every_chunk_failing_is_failed(client, tmp_path):
     tasks = [FakeTask(f"k{i}", "f", 1.0, fatal="/x.laz") for i in range(3)]
     rep = run(FakePrepared(tasks, tmp_path), client)
     assert rep.state is JobState.FAILED and rep.failed == 3 and "all 3 chunks failed" in rep.error
 
 
+@pytest.mark.cluster
 def test_empty_chunks(client, tmp_path):
     tasks = tasks_for(3, empty=True)
     led = MemoryLedger()
@@ -218,6 +239,7 @@ def test_empty_chunks(client, tmp_path):
     assert led.counts() == {"empty": 3}
 
 
+@pytest.mark.cluster
 def test_stop_then_resume_does_not_recompute_done_chunks(client, tmp_path):
     tasks = tasks_for(16, sleep=0.05)
     led = MemoryLedger()
@@ -246,6 +268,7 @@ def test_stop_then_resume_does_not_recompute_done_chunks(client, tmp_path):
     assert all(r.state is ChunkState.DONE for r in recs.values())
 
 
+@pytest.mark.cluster
 def test_cancel_stops_within_a_second_and_keeps_done_chunks(client, tmp_path):
     tasks = tasks_for(40, sleep=0.3)
     led = MemoryLedger()
@@ -264,6 +287,7 @@ def test_cancel_stops_within_a_second_and_keeps_done_chunks(client, tmp_path):
         assert np.all(np.load(tmp_path / f"{r.key}.npy") == float(r.fingerprint[2:]))
 
 
+@pytest.mark.cluster
 def test_task_stream_error_fails_the_job(client, tmp_path):
     rep = run(FakePrepared(tasks_for(10), tmp_path, fail_after=3), client)
     assert rep.state is JobState.FAILED and "catalogue went away" in rep.error
@@ -271,7 +295,7 @@ def test_task_stream_error_fails_the_job(client, tmp_path):
 
 def test_console_progress_prints_done_total_rate_and_eta():
     buf = io.StringIO()
-    cp = ConsoleProgress(buf, interval=0.0)
+    cp = ProgressDisplay(buf, interval=0.0)
     cp(Progress("running", 40, 10, 1, 2, 0, 0, 5_000_000, 10.0, 500_000.0, 1.1, 26.4))
     cp(Progress("succeeded", 40, 39, 1, 0, 0, 0, 20_000_000, 40.0, 500_000.0, 1.0, 0.0))
     lines = buf.getvalue().splitlines()
@@ -308,7 +332,7 @@ def test_a_chunk_that_kills_its_workers_does_not_sink_the_job(tmp_path):
     held is recomputed, the chunk succeeds on a restarted worker, the others are unaffected."""
     from distributed import Client
 
-    from pointmill.service.runner import make_local_cluster
+    from pointmill.service.cluster import make_local_cluster
 
     tasks = tasks_for(6)
     tasks[2] = FakeTask(tasks[2].key, "fpk", 2.0, crash=2)
@@ -318,10 +342,15 @@ def test_a_chunk_that_kills_its_workers_does_not_sink_the_job(tmp_path):
                       ledger=led, policy=FAST, max_in_flight=2)
     assert rep.state is JobState.SUCCEEDED, rep.failures
     assert len((tmp_path / f"{tasks[2].key}.runs").read_text().splitlines()) == 3
+    # Dask ran it again twice by itself; the report and the ledger count those attempts too
+    print(rep.retries, rep.lost_attempts, rep.lost_seconds, {r.key: r.attempts for r in led.chunks()})
+    assert (rep.retries, rep.lost_attempts) == (2, 2)
+    assert {r.key: r.attempts for r in led.chunks()} == {t.key: 3 if t is tasks[2] else 1 for t in tasks}
     for t in tasks:
         assert np.all(np.load(tmp_path / f"{t.key}.npy") == t.value)
 
 
+@pytest.mark.cluster
 def test_two_runs_on_one_output_are_refused(client, tmp_path):
     from types import SimpleNamespace
 
@@ -336,6 +365,7 @@ def test_two_runs_on_one_output_are_refused(client, tmp_path):
     assert rep.state is JobState.SUCCEEDED
 
 
+@pytest.mark.cluster
 def test_output_lock_dies_with_its_process(tmp_path):
     import signal
     import subprocess

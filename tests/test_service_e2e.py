@@ -43,7 +43,8 @@ def free_port() -> int:
 
 def job_spec(catalog, output, **kw) -> dict:
     d = {"catalog": str(catalog), "output": str(output), "crs": "EPSG:25832", "area": AREA, "tile": 20.0,
-         "cell": 1.0, "buffer": 10.0}
+         "cell": 1.0, "buffer": 10.0,
+         "allow_seams": True}
     d.update(kw)
     return d
 
@@ -67,7 +68,8 @@ def tile_of(layout_tiles, key, arr):
 class Server:
     """``pointmill serve`` in its own session; joins ``scheduler``, or starts its own LocalCluster."""
 
-    def __init__(self, root: Path, store: Path, *, scheduler: str | None = None, schedules: str = ""):
+    def __init__(self, root: Path, store: Path, *, scheduler: str | None = None, schedules: str = "",
+                 roots: Path | None = None):
         self.port = free_port()
         self.root = root
         cfg = root / f"service-{self.port}.toml"
@@ -75,6 +77,8 @@ class Server:
 store = "{store}"
 host = "127.0.0.1"
 port = {self.port}
+input_roots = ["{roots or root}"]
+output_roots = ["{roots or root}"]
 n_workers = 2
 {f'scheduler = "{scheduler}"' if scheduler else ""}
 max_in_flight = 2
@@ -134,7 +138,7 @@ def cluster():
     """A LocalCluster of 2 worker processes shared by the module (its workers warm up once)."""
     from distributed import Client as DaskClient
 
-    from pointmill.service.runner import make_local_cluster
+    from pointmill.service.cluster import make_local_cluster
 
     c = make_local_cluster(2)
     dc = DaskClient(c)
@@ -198,6 +202,11 @@ def test_submit_and_finish_equals_pointmill_run(scene, server, cluster):
     assert {"read", "ground", "dtm", "write"} <= set(rep["timings"])
     assert sum(rep["workers"].values()) == 36
     assert set(rep["workers"]) == set(cluster[1].scheduler_info()["workers"])  # both workers of the cluster
+    # a served job takes the one job path: the mosaic carries the same report, with the job's id
+    import zarr
+
+    stored = zarr.open_group(str(root / "served.zarr"), mode="r").attrs["pointmill:report"]
+    assert stored["job_id"] == job.id and stored["done"] == 36 and stored["workers"] == rep["workers"]
 
 
 def test_auth_over_http(scene, server):
@@ -312,7 +321,7 @@ def test_sigkill_halfway_then_resume(scene, cluster):
     work = root / "crash"
     work.mkdir()
     store = work / "service.sqlite"
-    a = Server(work, store)
+    a = Server(work, store, roots=root)
     try:
         job = a.client.submit(job_spec(root / "cat.sqlite", work / "crash.zarr"))
         wait_until(lambda: job.status().chunks.get("done", 0) >= 12, timeout=180, poll=0.02)
@@ -325,7 +334,7 @@ def test_sigkill_halfway_then_resume(scene, cluster):
     assert con.execute("SELECT state FROM jobs WHERE id = ?", (job.id,)).fetchone()[0] == "running"
     con.close()
 
-    b = Server(work, store, scheduler=cluster[0])
+    b = Server(work, store, scheduler=cluster[0], roots=root)
     try:
         st = b.client.job(job.id).wait(poll=0.2, timeout=240)
         assert st.state == "succeeded", st.data
@@ -361,7 +370,8 @@ def test_scheduled_rescan_then_incremental_job(scene, cluster):
     out = work / "nightly.zarr"
     shutil.copytree(root / "reference.zarr", out)  # last night's mosaic
     t = {"now": 1_700_000_000.0}  # 2023-11-14 22:13:20 UTC
-    settings = load_settings(None, store=str(work / "svc.sqlite"), poll_interval=0.1, schedules=[{
+    settings = load_settings(None, store=str(work / "svc.sqlite"), poll_interval=0.1, input_roots=[str(work)],
+                             output_roots=[str(work)], schedules=[{
         "name": "nightly", "cron": "0 2 * * *", "rescan": [str(work / "laz")], "incremental": True,
         "spec": job_spec(work / "cat.sqlite", out)}])
     svc = Service(settings, client=cluster[1], clock=lambda: t["now"])
@@ -410,12 +420,13 @@ def test_cli_submit_wait_jobs_status_cancel(scene, server, monkeypatch, capsys):
     assert main(["submit", str(jobfile), "--wait"]) == 0
     out = capsys.readouterr()
     jid = out.out.splitlines()[0]
-    assert out.out.splitlines()[-1] == f"{jid}: succeeded"
+    assert out.out.splitlines()[-2:] == [f"{jid}: succeeded; 36/36 chunks", f"mosaic: {root / 'cli.zarr'}"]
     assert f"{jid} [##############################] 36/36" in out.err  # the progress bar
     got = mosaic(root / "cli.zarr")
     np.testing.assert_array_equal(got["dtm"], ref["dtm"])
     assert main(["jobs", "--state", "succeeded"]) == 0
-    assert jid in capsys.readouterr().out
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["ID", "STATE", "CHUNKS", "CREATED", "OUTPUT"] and jid in lines[1]
     assert main(["status", jid]) == 0
     out = capsys.readouterr().out
     assert "succeeded" in out and "chunks: done 36" in out

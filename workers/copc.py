@@ -1,11 +1,7 @@
-"""Range reads of COPC files: only the octree nodes that meet a box are fetched and decoded.
+"""COPC files: only the octree nodes that meet a box are fetched and decoded (laspy's ``CopcReader``).
 
-A COPC file is a LAZ 1.4 file whose points are stored as an octree of independently
-compressed chunks, with a hierarchy that says where each node's bytes are. laspy's
-``CopcReader`` walks the hierarchy for a query box and fetches just those byte ranges;
-this module wraps it, counts the bytes actually read from the file (so benchmarks can
-report the read fraction), and returns plain arrays. The writer for tests and benchmarks
-is :func:`pointmill.testing.copc.write_copc`.
+:func:`read_copc_box` also counts the bytes read (benchmarks report the read fraction);
+:class:`CopcSource` is the reader's COPC source. Test files: :func:`pointmill.testing.copc.write_copc`.
 """
 from __future__ import annotations
 
@@ -16,9 +12,12 @@ import laspy
 import numpy as np
 from laspy.copc import Bounds, CopcReader
 
-from pointmill.catalog.errors import UnreadableFileError
+from pointmill.errors import UnreadableFileError
 
-__all__ = ["read_copc_box", "copc_node_count", "CountingFile"]
+from .las import check_before_decoding
+from .source import FilePoints, PointSource, header_consistent
+
+__all__ = ["read_copc_box", "copc_node_count", "CountingFile", "CopcSource"]
 
 _FIELDS = ("classification", "return_number", "number_of_returns")
 # layers to decompress (LAS 1.4 layered formats 6-10 can skip the others): x, y, returns, z, class, flags
@@ -81,7 +80,8 @@ def read_copc_box(path, bounds_native, *, resolution: float | None = None, field
     returns, classification and flags are decompressed (pass ``decompression`` for more fields). ``resolution`` (file units) stops at
     the octree level giving that point spacing (None: full resolution). Returns
     ``{"points": {"x", "y", "z" (float64, absolute), "withheld" (bool), *fields}, "points_read":
-    points decoded, "nodes_read", "bytes_read": bytes read from the file, "file_size"}``.
+    points decoded, "nodes_read", "bytes_read": bytes read from the file, "file_size", "lost": points
+    decoded but left out as inconsistent with the header, by kind}``.
     Raises UnreadableFileError naming the file when it is not a readable COPC file.
     """
     xmin, ymin, xmax, ymax = _bounds2d(bounds_native)
@@ -91,6 +91,7 @@ def read_copc_box(path, bounds_native, *, resolution: float | None = None, field
     stream = CountingFile(path)
     try:
         with CopcReader(stream, close_fd=False, decompression_selection=sel) as reader:
+            check_before_decoding(path, reader.header)
             q = Bounds(mins=np.array([xmin, ymin]), maxs=np.array([xmax, ymax]))
             level = None
             if resolution is not None:
@@ -102,15 +103,17 @@ def read_copc_box(path, bounds_native, *, resolution: float | None = None, field
             # strict box test in float64 (laspy's own filter works on rounded integer bounds)
             x = np.asarray(pts.x, dtype=np.float64)
             y = np.asarray(pts.y, dtype=np.float64)
-            keep = (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax)
-            out = {"x": x[keep], "y": y[keep], "z": np.asarray(pts.z, dtype=np.float64)[keep]}
+            z = np.asarray(pts.z, dtype=np.float64)
+            valid, lost = header_consistent(reader.header, x, y, z)  # counted, never silently dropped
+            keep = (x >= xmin) & (x <= xmax) & (y >= ymin) & (y <= ymax) & valid
+            out = {"x": x[keep], "y": y[keep], "z": z[keep]}
             names = set(pts.point_format.dimension_names)
             out["withheld"] = (np.asarray(pts["withheld"], dtype=bool)[keep] if "withheld" in names
                                else np.zeros(int(keep.sum()), bool))
             for f in fields:
                 out[f] = np.asarray(pts[f])[keep]
             return {"points": out, "points_read": int(len(x)), "nodes_read": len(nodes),
-                    "bytes_read": stream.bytes_read, "file_size": size}
+                    "bytes_read": stream.bytes_read, "file_size": size, "lost": lost}
     except UnreadableFileError:
         raise
     except Exception as exc:
@@ -141,3 +144,29 @@ def copc_node_count(path) -> tuple[int, int]:
         nodes = load_octree_for_query(reader.source, reader.copc_info, reader.root_page, query_bounds=None,
                                       level_range=None)
         return len(nodes), int(sum(n.point_count for n in nodes))
+
+
+class CopcSource(PointSource):
+    """COPC files (``is_copc`` in the catalogue), read node by node: only what meets the box."""
+
+    name = "copc"
+    cacheable = False  # each chunk reads its own nodes; keeping whole files would defeat that
+
+    @classmethod
+    def is_available(cls) -> bool:
+        return bool(laspy.LazBackend.detect_available())  # COPC points are LAZ-compressed
+
+    def accepts(self, ref) -> bool:
+        return bool(getattr(ref, "is_copc", False))
+
+    def read(self, path: str, box=None) -> tuple[FilePoints, int]:
+        if box is None:
+            with CopcReader.open(os.fspath(path)) as r:
+                h = r.header
+                box = (h.mins[0], h.mins[1], h.maxs[0], h.maxs[1])
+        res = read_copc_box(path, box)
+        a = res["points"]
+        pts = FilePoints.kept(a["x"], a["y"], a["z"], a["classification"], a["return_number"],
+                              a["number_of_returns"], a.get("withheld"))
+        pts.lost = dict(res.get("lost") or {})
+        return pts, int(res["points_read"])

@@ -1,9 +1,9 @@
 """Raster helpers shared by the grid-based ground filters (SMRF, PMF).
 
 Everything here is *local*: the value of an output cell depends only on input cells
-within a stated number of cells, and grids are binned as ``floor(x / cell)`` in chunk-local
-coordinates, so a chunk whose buffer covers that reach computes exactly what a single
-large run computes (see :mod:`workers.chunk`). Empty cells are NaN and are ignored by
+within a stated number of cells, and grids are binned as ``floor(X / cell)`` of the
+absolute coordinates (chunk-local + origin), so a chunk whose buffer covers that reach
+computes exactly what a single large run computes, whatever its tile size. Empty cells are NaN and are ignored by
 the morphology (they neither erode nor dilate anything) instead of being inpainted first,
 which keeps the morphology exact and local.
 
@@ -33,8 +33,9 @@ SQRT2M1 = math.sqrt(2.0) - 1.0
 class CellGrid:
     """Point → cell binning of a point set at ``cell`` metres, globally aligned.
 
-    ``col0``/``row0`` are the global cell indices (floor(x / cell)) of column/row 0;
-    row index grows northwards (internal rasters, not the north-up output rasters).
+    ``col0``/``row0`` are the global cell indices (floor(X / cell), X = x + origin x) of
+    column/row 0; row index grows northwards (internal rasters, not the north-up output
+    rasters).
     """
 
     cell: float
@@ -45,11 +46,16 @@ class CellGrid:
     col: np.ndarray  # per point, int64
     row: np.ndarray
     flat: np.ndarray  # per point, row * ncols + col
+    origin: tuple[float, float] = (0.0, 0.0)
 
     @classmethod
-    def of(cls, x: np.ndarray, y: np.ndarray, cell: float, pad: int = 1) -> "CellGrid":
-        gx = np.floor(x / cell).astype(np.int64)
-        gy = np.floor(y / cell).astype(np.int64)
+    def of(cls, x: np.ndarray, y: np.ndarray, cell: float, pad: int = 1, origin=(0.0, 0.0)) -> "CellGrid":
+        """The points' bounding box of cells plus ``pad`` cells on every side. Operations on
+        the grid treat an empty cell as no data, the same as a cell outside the grid, so the
+        result does not depend on the extent (which follows the chunk's points)."""
+        ox, oy = float(origin[0]), float(origin[1])
+        gx = np.floor((np.asarray(x, np.float64) + ox) / cell).astype(np.int64)
+        gy = np.floor((np.asarray(y, np.float64) + oy) / cell).astype(np.int64)
         if len(x):
             c0, r0 = int(gx.min()) - pad, int(gy.min()) - pad
             nc, nr = int(gx.max()) - c0 + 1 + pad, int(gy.max()) - r0 + 1 + pad
@@ -58,7 +64,7 @@ class CellGrid:
             nc = nr = 1
         col = gx - c0
         row = gy - r0
-        return cls(cell, c0, r0, nr, nc, col, row, row * nc + col)
+        return cls(cell, c0, r0, nr, nc, col, row, row * nc + col, (ox, oy))
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -91,17 +97,18 @@ class CellGrid:
         """Bilinear interpolation between cell centres; NaN cells are left out and the
         remaining weights renormalised (NaN only if all four are NaN)."""
         return _bilinear(np.ascontiguousarray(grid, np.float64), np.asarray(x, np.float64),
-                         np.asarray(y, np.float64), self.cell, float(self.col0), float(self.row0))
+                         np.asarray(y, np.float64), self.cell, float(self.col0), float(self.row0),
+                         self.origin[0], self.origin[1])
 
 
 @numba.njit(cache=True, nogil=True)
-def _bilinear(grid, x, y, cell, col0, row0):
+def _bilinear(grid, x, y, cell, col0, row0, ox, oy):
     nr, nc = grid.shape
     n = x.shape[0]
     out = np.empty(n)
     for k in range(n):
-        fx = x[k] / cell - 0.5 - col0
-        fy = y[k] / cell - 0.5 - row0
+        fx = (x[k] + ox) / cell - 0.5 - col0  # from absolute coordinates: the same in every chunk
+        fy = (y[k] + oy) / cell - 0.5 - row0
         j = int(np.floor(fx))
         i = int(np.floor(fy))
         tx = fx - j
@@ -222,7 +229,7 @@ def _square3_min_padded(p, q, t):
 
 
 @numba.njit(cache=True, nogil=True)
-def _progressive_kernel(surface, radii, thresholds, sq, cr):
+def _progressive_kernel(surface, radii, thresholds, sq, cr, present):
     """Fused progressive opening (see :func:`progressive_openings`); ``sq[r]``/``cr[r]``
     are the octagon's square and diamond parts for radius r."""
     nr, nc = surface.shape
@@ -252,7 +259,9 @@ def _progressive_kernel(surface, radii, thresholds, sq, cr):
         for i in range(1, nr + 1):
             for j in range(1, nc + 1):
                 v = e[i, j]
-                d[i, j] = -np.inf if v == np.inf else v
+                # only the erosions of data cells and the empty cells next to them are dilated
+                # (near_data): the same whatever the grid's extent
+                d[i, j] = -np.inf if (v == np.inf or not present[i - 1, j - 1]) else v
         for _ in range(sq[r]):
             _square3_max_padded(d, d2, t)
             d, d2 = d2, d
@@ -286,25 +295,42 @@ def progressive_openings(surface: np.ndarray, radii, thresholds) -> np.ndarray:
     rmax = int(radii.max())
     sq = np.array([octagon_parts(r)[0] for r in range(rmax + 1)], np.int64)
     cr = np.array([octagon_parts(r)[1] for r in range(rmax + 1)], np.int64)
-    return _progressive_kernel(np.ascontiguousarray(surface, np.float64), radii, thresholds, sq, cr)
+    return _progressive_kernel(np.ascontiguousarray(surface, np.float64), radii, thresholds, sq, cr,
+                               near_data(surface))
+
+
+NEAR = 1  # cells: an empty cell this close to a data cell counts in the openings
+
+
+def near_data(surface: np.ndarray) -> np.ndarray:
+    """Data cells and the empty cells within :data:`NEAR` cells (3×3 steps) of one: the cells
+    whose erosions the openings dilate. A rule on the data alone, so that the grid's extent
+    (which follows a chunk's points, with :data:`NEAR` cells of padding) never matters; the
+    gaps between sparse returns count, the far side of a data edge does not."""
+    valid = np.isfinite(surface)
+    return _dilate_octagon(np.where(valid, 1.0, -np.inf), NEAR, 0) > 0
 
 
 def close_radius1(surface: np.ndarray) -> np.ndarray:
-    """Closing with the 3×3 cross (NaN ignored): fills pits one or two cells wide."""
+    """Closing with the 3×3 cross (NaN ignored: only the data cells' dilations are eroded, so
+    an empty cell is the same inside the grid as outside it): fills pits one cell wide."""
     valid = np.isfinite(surface)
     d = _cross(np.where(valid, surface, -np.inf), np.maximum)
-    return _cross(np.where(np.isinf(d), np.inf, d), np.minimum)
+    return _cross(np.where(np.isinf(d) | ~valid, np.inf, d), np.minimum)
 
 
 # -- local inpainting ------------------------------------------------------------------
 
+Z_QUANTUM = 2.0 ** -16  # m: heights enter the plane fits as integers of this
+
+
 def fill_planar(surface: np.ndarray, max_half: int, min_cells: int = 4, block: int = 128) -> np.ndarray:
     """Fill NaN cells with a local plane fitted to the valid cells around them.
 
-    The grid is filled in blocks of ``block`` cells (plus a ``max_half`` margin): each
-    cell's value depends only on its own neighbourhood either way, and small blocks keep
-    the summed-area tables' magnitudes small, so that rounding (hence the difference
-    between two chunkings of the same area) stays near 1e-10 m instead of 1e-5 m.
+    The grid is filled in blocks of ``block`` cells (plus a ``max_half`` margin), which
+    keeps the integer summed-area tables small. The moments are exact integers (heights
+    quantised to :data:`Z_QUANTUM`) taken about the cell being filled, so a cell's value
+    is the same bit for bit however the grid is cut: the same in every chunk.
     """
     nr, nc = surface.shape
     if nr <= block and nc <= block:
@@ -330,25 +356,22 @@ def _fill_planar(surface: np.ndarray, max_half: int, min_cells: int = 4) -> np.n
     ``max_half``, every still-empty cell gets the value at its centre of the
     least-squares plane through the valid cells in its (2h+1)² box, once that box holds
     at least ``min_cells`` valid cells spread in both directions (else the next scale is
-    tried; at the last scale, their mean). Planes are reproduced exactly and the fill
-    never reaches further than ``max_half`` cells, so it is seam-free for a buffer of
-    that width; cells with no data within ``max_half`` stay NaN. Box sums come from
-    summed-area tables of the nine moments, evaluated only at the cells still empty.
+    tried; at the last scale, their mean). Planes are reproduced (to the height quantum)
+    and the fill never reaches further than ``max_half`` cells, so it is seam-free for a
+    buffer of that width; cells with no data within ``max_half`` stay NaN. Box sums come
+    from int64 summed-area tables of the nine moments, moved to the target cell in
+    integers, evaluated only at the cells still empty.
     """
     valid = np.isfinite(surface)
     out = surface.copy()
     if valid.all() or not valid.any():
         return out
     nr, nc = surface.shape
-    w = valid.astype(np.float64)
-    # centre z and the coordinates (rounding only; the fit is translation invariant)
-    z0 = float(np.median(surface[valid][:: max(1, int(valid.sum()) // 1000)]))
-    zz = np.where(valid, surface - z0, 0.0)
-    yy, xx = np.indices(surface.shape, dtype=np.float64)
-    xx -= nc // 2
-    yy -= nr // 2
+    w = valid.astype(np.int64)
+    zz = np.where(valid, np.round(np.where(valid, surface, 0.0) / Z_QUANTUM), 0).astype(np.int64)
+    yy, xx = np.indices(surface.shape, dtype=np.int64)
     fields = np.stack([w, w * xx, w * yy, w * xx * xx, w * xx * yy, w * yy * yy, zz, zz * xx, zz * yy])
-    sat = np.zeros((9, nr + 1, nc + 1))
+    sat = np.zeros((9, nr + 1, nc + 1), np.int64)
     np.cumsum(np.cumsum(fields, axis=1), axis=2, out=sat[:, 1:, 1:])
     del fields
     ti, tj = np.nonzero(~valid)
@@ -360,25 +383,36 @@ def _fill_planar(surface: np.ndarray, max_half: int, min_cells: int = 4) -> np.n
         j0 = np.clip(tj - h, 0, nc)
         j1 = np.clip(tj + h + 1, 0, nc)
         m = sat[:, i1, j1] - sat[:, i0, j1] - sat[:, i1, j0] + sat[:, i0, j0]
+        # moments about the target cell (xt, yt), exactly, in integers
+        xt, yt = tj.astype(np.int64), ti.astype(np.int64)
         s0 = m[0]
+        s1x = m[1] - xt * s0
+        s1y = m[2] - yt * s0
+        sxx = m[3] - 2 * xt * m[1] + xt * xt * s0
+        sxy = m[4] - xt * m[2] - yt * m[1] + xt * yt * s0
+        syy = m[5] - 2 * yt * m[2] + yt * yt * s0
+        sz = m[6]
+        sxz = m[7] - xt * m[6]
+        syz = m[8] - yt * m[6]
         last = h >= max_half
-        sel = s0 >= min_cells - 0.5
+        sel = s0 >= min_cells
         with np.errstate(invalid="ignore", divide="ignore"):
-            mx, my = m[1] / s0, m[2] / s0
-            cxx = m[3] / s0 - mx * mx
-            cxy = m[4] / s0 - mx * my
-            cyy = m[5] / s0 - my * my
-            mz = m[6] / s0
-            cxz = m[7] / s0 - mx * mz
-            cyz = m[8] / s0 - my * mz
+            f0 = s0.astype(np.float64)
+            mx, my = s1x / f0, s1y / f0
+            cxx = sxx / f0 - mx * mx
+            cxy = sxy / f0 - mx * my
+            cyy = syy / f0 - my * my
+            mz = sz / f0
+            cxz = sxz / f0 - mx * mz
+            cyz = syz / f0 - my * mz
             det = cxx * cyy - cxy * cxy
             # spread in both directions: smaller eigenvalue ≥ 5 % of a full box's variance
             lam_min = 0.5 * (cxx + cyy) - np.sqrt(0.25 * (cxx - cyy) ** 2 + cxy * cxy)
             good = sel & (lam_min >= 0.05 * h * (h + 1) / 3.0)
             bx = np.where(good, (cxz * cyy - cyz * cxy) / det, 0.0)
             by = np.where(good, (cyz * cxx - cxz * cxy) / det, 0.0)
-            val = mz + bx * (xx[ti, tj] - mx) + by * (yy[ti, tj] - my) + z0
-        take = good | (last & (s0 > 0.5))
+            val = (mz - bx * mx - by * my) * Z_QUANTUM
+        take = good | (last & (s0 > 0))
         out[ti[take], tj[take]] = val[take]
         if last:
             break
