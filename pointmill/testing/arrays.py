@@ -118,7 +118,8 @@ def run_array(scene, out_dir, density: float, directions, *, seed: int = 0, use_
                                          "use_classes": use_classes}})
     run_serial(spec)
     g = zarr.open_group(spec.output, mode="r")
-    return {k: np.asarray(g[k][:], np.float64) for k in ("lambda_p", "lambda_f", "wall_area_index")}
+    m = g["morphology"]  # the coarse layers live in the mosaic's morphology group
+    return {k: np.asarray(m[k][:], np.float64) for k in ("lambda_p", "lambda_f", "wall_area_index")}
 
 
 def interior_errors(got: dict, lp, lf, wai) -> dict:
