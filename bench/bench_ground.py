@@ -157,10 +157,10 @@ def _print_block(m, s, rows, rate, out):
         print(line, file=out)
 
 
-def speed(methods, n_target=1_000_000, density=10.0, out=sys.stdout):
-    """points/s of each filter (defaults) on a synthetic urban scene of ~n_target points,
+def speed(methods, n_target=1_000_000, density=10.0, out=sys.stdout, sets=None):
+    """points/s of each filter (defaults, or each of ``sets``) on a synthetic urban scene of ~n_target points,
     one core, plus the CSF reference package for comparison."""
-    from pointmill.workers.ground import classify_ground, resolve
+    from pointmill.workers.ground import METHODS, classify_ground, resolve
     from pointmill.testing.synthetic import make_scene, sample_points
 
     side = float(np.ceil(np.sqrt(n_target / density)))
@@ -168,8 +168,11 @@ def speed(methods, n_target=1_000_000, density=10.0, out=sys.stdout):
     pts = sample_points(make_scene(0, b, kind="urban"), density=density)
     x, y, z = pts["x"] - b[0], pts["y"] - b[1], pts["z"]
     kw = dict(return_number=pts["return_number"], number_of_returns=pts["number_of_returns"])
-    print(f"\n== speed: synthetic urban scene, {len(x)} points, {density} pts/m², defaults, one core", file=out)
-    runs = [(m, resolve(m)) for m in methods]
+    print(f"\n== speed: synthetic urban scene, {len(x)} points, {density} pts/m², one core", file=out)
+    resolve("smrf")  # loads the built-in methods
+    runs = [(m if s == "default" else f"{m} [{s}]", resolve(m, None if s == "default" else s))
+            for m in methods for s in (sets or ["default"])
+            if s == "default" or s in METHODS[m].presets]
     if "csf" in methods:
         runs.append(("csf (reference C++ package)", resolve("csf", None, {"engine": "reference"})))
     for name, params in runs:
@@ -266,7 +269,7 @@ def main(argv=None):
             Path(a.json).write_text(json.dumps(rows, indent=1))
         return 0
     if a.speed_only:
-        speed(a.methods)
+        speed(a.methods, sets=a.sets)
         return 0
     rows = run(a.methods, a.sets, a.groups, noise_on=not a.no_noise)
     speed(a.methods)

@@ -73,8 +73,10 @@ def test_total_error_steep_forest(steep, method):
 
 # -- seam-free --------------------------------------------------------------------------
 
-@pytest.mark.parametrize("method", FILTERS)
-def test_one_chunk_equals_nine(method):
+@pytest.mark.parametrize("method,preset", [(m, None) for m in FILTERS] + [("smrf", "urban")])
+def test_one_chunk_equals_nine(method, preset):
+    """Seam-free: 1 chunk and 9 chunks (each buffered by the filter's neighbourhood) agree
+    point by point; also for ``urban``, the README's city recommendation (window 30 m)."""
     tile = 100.0
     # PTIN's buffer (110 m) makes every chunk nearly the whole scene: a sparser cloud keeps it fast
     pts = _scene("urban", size=3 * tile, density=1.0 if method == "ptin" else 2.0, seed=5)
@@ -82,7 +84,7 @@ def test_one_chunk_equals_nine(method):
     noise = classify_noise(pts["x"] - ORIGIN[0], pts["y"] - ORIGIN[1], pts["z"])
     pts = {k: v[~noise] for k, v in pts.items()}
     off = NoiseParams(enabled=False)
-    params = resolve(method)
+    params = resolve(method, preset)
     buf = params.neighbourhood()
     g1, _ = _classify(pts, method, params, noise=off)
     g9 = np.zeros_like(g1)
