@@ -115,9 +115,10 @@ def load_site(name: str, files, data: Path, own_dtm: bool = False) -> Site:
     out = prod.chunk
     if own_dtm:
         grid = prod.layers["dtm"]
-    else:  # the vendor's ground, in the classes too (our noise flags stay)
+    else:  # the vendor's ground, in the classes too (our noise flags stay); the TIN spans every
+        # gap (the pipeline's DTM leaves holes wider than max_gap NaN: sample_c is nearly all roof)
         g = c == 2
-        grid = raster.dtm(win, chunk.x[g], chunk.y[g], chunk.z[g], margin=buffer).z
+        grid = raster.dtm(win, chunk.x[g], chunk.y[g], chunk.z[g], margin=buffer, max_gap=1e4, max_fill=1e4).z
         out.classification = np.where(out.classification == 7, 7, np.where(g, 2, 1)).astype(np.uint8)
     hag = out.z - raster.sample_bilinear(win, grid, out.x, out.y)
     return Site(name, [f for f, _ in files], out, hag, c.astype(np.uint8), fid, cell, win)
