@@ -5,7 +5,7 @@ above the DTM a class: 6 (building) or 3/4/5 (vegetation, by height). With
 ``use_classes`` a point that already carries one of these ASPRS classes keeps it; all
 others are classified from local geometry:
 
-1. **Covariance features.** On a 1 m grid aligned on the tile, the single-return
+1. **Covariance features.** On a 1 m grid (on multiples of 1 m in the CRS), the single-return
    elevated point nearest each cell's centre (ties broken by position) stands for the
    cell's single-return points. Its ``knn`` nearest elevated neighbours within
    ``feature_radius`` m (3-D; a grid search in numba, ties broken by position so that the
@@ -19,8 +19,8 @@ others are classified from local geometry:
    the vote below cannot pass whatever their planarity (multi-return pulses dominate
    every window they are in) are not queried at all. Planarity (λ2 − λ3)/λ1 and
    scattering λ3/λ1 are available per point too (:func:`point_features`).
-2. **Neighbourhood vote.** On a 0.5 m grid aligned on the tile, a point is a building
-   *candidate* when at least 30 % of the elevated points within ``vote_radius`` m
+2. **Neighbourhood vote.** On a 0.5 m grid (multiples of 0.5 m), a point is a building
+   *candidate* when at least 20 % of the elevated points within ``vote_radius`` m
    (horizontally) are planar and less than 70 % of them belong to multi-return pulses
    (vegetation gives multiple returns, roofs one).
 3. **Opening.** Candidates survive only within ``opening_radius`` m of a *core* cell,
@@ -62,9 +62,13 @@ OBJECT_CLASSES = VEG_CLASSES + (CLASS_BUILDING,)
 _KEEP = np.zeros(256, bool)
 _KEEP[[CLASS_GROUND, CLASS_NOISE, 9, 10, 11, 13, 14, 15, 16, 17, CLASS_HIGH_NOISE]] = True
 
-_GRID = 0.5  # m, target cell of the vote / opening grid (adjusted to divide the tile)
-_FEATURE_GRID = 1.0  # m, one feature query per cell (adjusted likewise)
+_GRID = 0.5  # m, cell of the vote / opening grid, on multiples of it in the CRS (whatever the tile)
+_FEATURE_GRID = 1.0  # m, one feature query per cell (likewise)
 _PLANE_TOL = 0.1  # m: neighbours this close to the fitted plane are inliers
+# m²: squared distances this close are a tie (broken by position). Local coordinates differ
+# between chunks by their origin, and so do the last bits of a distance: an exact tie on a
+# survey's centimetre grid must not be decided by rounding
+_TIE = 1e-9
 _MIN_INLIERS = 0.9
 _MAX_CURVATURE = 0.02
 _REFITS = 2  # refits of a feature plane on its inliers
@@ -188,11 +192,13 @@ def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, n
                         d2 = dx * dx + dy * dy + dz * dz
                         if d2 > r2max:
                             continue
-                        if m == k and (d2 > bd[k - 1] or (d2 == bd[k - 1] and not _before(x, y, z, j, bj[k - 1]))):
+                        if m == k and (d2 > bd[k - 1] + _TIE or (abs(d2 - bd[k - 1]) <= _TIE
+                                                                  and not _before(x, y, z, j, bj[k - 1]))):
                             continue
                         # insert, keeping (d2, position) sorted
                         p = m if m < k else k - 1
-                        while p > 0 and (bd[p - 1] > d2 or (bd[p - 1] == d2 and _before(x, y, z, j, bj[p - 1]))):
+                        while p > 0 and (bd[p - 1] > d2 + _TIE or (abs(bd[p - 1] - d2) <= _TIE
+                                                                    and _before(x, y, z, j, bj[p - 1]))):
                             if p < k:
                                 bd[p] = bd[p - 1]
                                 bj[p] = bj[p - 1]
@@ -507,7 +513,7 @@ def _representatives(x, y, z, flat, eligible, g, c0, r0, W, ncell):
         dy = y[i] - (r0 + f // W + 0.5) * g
         d2 = dx * dx + dy * dy
         j = best[f]
-        if j < 0 or d2 < bd[f] or (d2 == bd[f] and _before(x, y, z, i, j)):
+        if j < 0 or d2 < bd[f] - _TIE or (abs(d2 - bd[f]) <= _TIE and _before(x, y, z, i, j)):
             best[f] = i
             bd[f] = d2
     rep = np.zeros(x.shape[0], np.bool_)
@@ -567,14 +573,15 @@ def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params,
     single = multi == 0
     tb = trusted[E]
 
-    # grid aligned on the tile (cell divides the tile), covering the buffered chunk
-    tile = chunk.tile_bounds[2] - chunk.tile_bounds[0]
-    g = tile / max(1, round(tile / _GRID))
-    x0, y0, x1, y1 = chunk.local_bounds
+    # grids on multiples of their cell in the CRS (not on the tile's corner: 37.5 m tiles
+    # would move a 1 m grid by half a cell), covering the buffered chunk
+    g = _GRID
+    xg, yg = _on_global_grid(chunk, x, y, g)
+    x0, y0, x1, y1 = _on_global_grid(chunk, *chunk.local_bounds, g)
     c0, r0 = math.floor(x0 / g), math.floor(y0 / g)
     W, H = math.floor(x1 / g) - c0 + 1, math.floor(y1 / g) - r0 + 1
     valid = ~_KEEP[cls] | (cls == CLASS_GROUND)  # every point but noise & co. counts in the densities
-    flat, inside = _grid_flat(x, y, g, c0, r0, W, H)
+    flat, inside = _grid_flat(xg, yg, g, c0, r0, W, H)
     fE = flat[E]
 
     n_elev = np.bincount(fE, minlength=W * H).reshape(H, W).astype(np.float64)
@@ -595,14 +602,16 @@ def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params,
     # neighbourhood grows where the survey is sparse: the radius that holds about knn
     # points at the density of the surrounding 5 x 5 cells (all points), between
     # feature_radius and feature_radius_max.
-    gf = tile / max(1, round(tile / _FEATURE_GRID))
-    fc0, fr0 = math.floor(x0 / gf), math.floor(y0 / gf)
-    FW, FH = math.floor(x1 / gf) - fc0 + 1, math.floor(y1 / gf) - fr0 + 1
-    ffE = _feature_cell(x[E], y[E], gf, fc0, fr0, FW, FH)
+    gf = _FEATURE_GRID
+    xf, yf = _on_global_grid(chunk, x, y, gf)
+    fx0, fy0, fx1, fy1 = _on_global_grid(chunk, *chunk.local_bounds, gf)
+    fc0, fr0 = math.floor(fx0 / gf), math.floor(fy0 / gf)
+    FW, FH = math.floor(fx1 / gf) - fc0 + 1, math.floor(fy1 / gf) - fr0 + 1
+    ffE = _feature_cell(xf[E], yf[E], gf, fc0, fr0, FW, FH)
     wanted = np.bincount(ffE[single & matters], minlength=FW * FH) > 0
-    rep = _cell_representatives(x[E], y[E], z[E], ffE, single & ~tb & wanted[ffE], gf, fc0, fr0, FW)
+    rep = _cell_representatives(xf[E], yf[E], z[E], ffE, single & ~tb & wanted[ffE], gf, fc0, fr0, FW)
     ri = np.nonzero(rep)[0]
-    n_all_f = np.bincount(_feature_cell(x[valid], y[valid], gf, fc0, fr0, FW, FH), minlength=FW * FH)
+    n_all_f = np.bincount(_feature_cell(xf[valid], yf[valid], gf, fc0, fr0, FW, FH), minlength=FW * FH)
     dens = _box_sum(n_all_f.reshape(FH, FW).astype(np.float64), _DENSITY_WINDOW).ravel() / (
         (2 * _DENSITY_WINDOW + 1) * gf) ** 2
     radii = np.clip(1.6 * np.sqrt(params.knn / (math.pi * np.maximum(dens[ffE[ri]], 1e-3))),
@@ -643,6 +652,14 @@ def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params,
         res[E[t]] = new[t]
         out.append(res)
     return out if many else out[0]
+
+
+def _on_global_grid(chunk: PointChunk, x, y, *rest):
+    """Local coordinates shifted so that multiples of the grid cell (the last argument) are
+    multiples of it in the CRS: (x, y) or (x0, y0, x1, y1) for a bounds tuple."""
+    *vals, g = (x, y, *rest)
+    sx, sy = math.fmod(chunk.origin[0], g), math.fmod(chunk.origin[1], g)
+    return tuple(v + (sx if k % 2 == 0 else sy) for k, v in enumerate(vals))
 
 
 def _feature_cell(x, y, gf, fc0, fr0, FW, FH):
@@ -703,7 +720,7 @@ def object_rasters(win, x: np.ndarray, y: np.ndarray, height_above_ground: np.nd
 @numba.njit(cache=True, nogil=True, inline="always")
 def _nearer(x, y, z, j, d2, best, bd):
     """Point j at squared distance d2 beats the current best (ties broken by position)."""
-    return best < 0 or d2 < bd or (d2 == bd and _before(x, y, z, j, best))
+    return best < 0 or d2 < bd - _TIE or (abs(d2 - bd) <= _TIE and _before(x, y, z, j, best))
 
 
 @numba.njit(cache=True, nogil=True)
