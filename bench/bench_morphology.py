@@ -84,7 +84,7 @@ def run(name, chunk, tile, mcell, cell, repeat):
     from pointmill.workers.pipeline import process_points
 
     p = MorphologyParams(cell=mcell, use_classes=False)
-    buffer = max(10.0, buffer_cells_needed(p) * cell)
+    buffer = max(10.0, buffer_cells_needed(p, cell) * cell)
     buffer = np.ceil(buffer / cell) * cell
     ctx = context(tile, cell, buffer)
     win = ctx.window
@@ -101,9 +101,9 @@ def run(name, chunk, tile, mcell, cell, repeat):
         t1 = time.perf_counter()
         cls = classify_objects(out, hag, p)
         t2 = time.perf_counter()
-        bh, vh = object_rasters(win, out.x, out.y, hag, cls, p, out.return_number)
+        bh, vh, off = object_rasters(win, out.x, out.y, hag, cls, p, out.return_number, with_offset=True)
         t3 = time.perf_counter()
-        res = tile_morphology(bh, vh, cell, p, win.b)
+        res = tile_morphology(bh, vh, cell, p, win.b, wall_offset=off)
         t4 = time.perf_counter()
         t["morphology"].append(t4 - tic)
         t["  height above ground"].append(t1 - tic)
