@@ -618,7 +618,8 @@ def test_9_run_help_says_which_options_need_input(capsys):
 
 
 def test_7_a_small_job_s_rate_is_not_rounded_to_zero(capsys):
-    from pointmill.service.progress import mpts, print_report
+    from pointmill.service.cmd_run import print_report
+    from pointmill.service.progress import mpts
     from pointmill.service.machine import JobState
     from pointmill.service.report import JobReport
 
