@@ -81,8 +81,6 @@ def load_site(name: str, files, data: Path, own_dtm: bool = False) -> Site:
     from pointmill.catalog.grid import MosaicLayout, TileGrid
     from pointmill.workers import raster
     from pointmill.workers.chunk import PointChunk
-    from pointmill.workers.ground import resolve
-    from pointmill.workers.noise import NoiseParams
     from pointmill.workers.pipeline import JobContext, process_points
 
     cols = {k: [] for k in ("x", "y", "z", "c", "rn", "nr", "f")}
@@ -107,9 +105,14 @@ def load_site(name: str, files, data: Path, own_dtm: bool = False) -> Site:
     chunk = PointChunk(x - ox, y - oy, z.astype(np.float64), np.ones(len(x), np.uint8), rn, nr, (ox, oy),
                        (ox - buffer, oy - buffer, ox + tile + buffer, oy + tile + buffer),
                        (ox, oy, ox + tile, oy + tile))
+    from pointmill.service.spec import JobSpec
+
+    # the default stages with smrf 'urban' (the city recommendation), as a job file would give them
+    stages = JobSpec.parse({"catalog": "-", "output": "-", "crs": "EPSG:2154", "tile": float(tile), "cell": cell,
+                            "buffer": buffer, "allow_seams": True, "products": ["dsm", "dtm", "chm"],
+                            "ground": {"method": "smrf", "preset": "urban"}}).stages
     ctx = JobContext(output="", layout=MosaicLayout(TileGrid(tile, cell), 0, 0, 0, 0), crs_wkt="",
-                     products=("dsm", "dtm", "chm"), buffer=buffer, ground_method="smrf",
-                     ground_params=resolve("smrf", "urban"), noise_params=NoiseParams())
+                     stages=tuple(stages), products=("dsm", "dtm", "chm"), buffer=buffer)
     prod = process_points(chunk, ctx)
     win = ctx.window
     out = prod.chunk

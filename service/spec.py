@@ -441,6 +441,13 @@ class JobSpec(_Strict):
 
     @model_validator(mode="after")
     def _buffer(self):
+        if self.buffer is not None:  # what a stage cannot run without, seams accepted or not
+            hard = {s.type: s.min_buffer(self.cell) for s in self.stages}
+            worst = max(hard, key=hard.get, default=None)
+            if worst is not None and self.effective_buffer() < hard[worst] - 1e-9:
+                raise OptionError("buffer", f"{self.buffer:g} m is less than the {hard[worst]:g} m the {worst} stage "
+                                            f"cannot run without, even with allow_seams; give at least "
+                                            f"buffer = {hard[worst]:g}")
         if self.buffer is not None and not self.allow_seams:
             need = self.required_buffer()
             if self.effective_buffer() < need - 1e-9:

@@ -200,7 +200,7 @@ def test_viewer_in_headless_chromium(service, driver, tmp_path):
 
     # 2. a job is submitted: the page lists it and follows its state to the end, without a reload
     spec = {"catalog": str(root / "cat.sqlite"), "output": str(root / "city.zarr"), "crs": "EPSG:25832",
-            "area": AREA, "tile": 25.0, "cell": 1.0, "buffer": 15.0, "allow_seams": True, "name": "browser-city",
+            "area": AREA, "tile": 25.0, "cell": 1.0, "buffer": 28.0, "allow_seams": True, "name": "browser-city",
             "products": ["dsm", "dtm", "chm", "morphology"], "morphology": {"cell": 25.0, "directions": 4}}
     job = client.submit(spec)
     seen = set()

@@ -64,6 +64,11 @@ class Stage(BaseModel):
         """How far (m, in x and in y) a result of this stage depends on its input, for base cells of ``cell`` m."""
         return 0.0
 
+    def min_buffer(self, cell: float) -> float:
+        """The smallest buffer (m) this stage can run with at all, even when a job accepts seams
+        (``allow_seams``): 0 unless its kernels need a margin around the tile."""
+        return 0.0
+
     def outputs(self, layout) -> tuple[Layer, ...]:
         """The layers this stage writes into a mosaic of ``layout`` (a :class:`catalog.grid.MosaicLayout`)."""
         return ()

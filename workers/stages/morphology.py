@@ -29,6 +29,12 @@ class MorphologyStage(Stage, MorphologyParams):
         for the height above the bilinear DTM."""
         return MorphologyParams.neighbourhood(self, cell) + 3 * cell
 
+    def min_buffer(self, cell: float = 1.0) -> float:
+        """The wall fits' and the building raster's margin (:func:`~pointmill.workers.morphology.buffer_cells_needed`)."""
+        from pointmill.workers.morphology import buffer_cells_needed
+
+        return buffer_cells_needed(self, cell) * cell
+
     def _arrays(self, layout):
         from pointmill.workers.morphology_stage import morphology_arrays
 
