@@ -168,8 +168,9 @@ def test_a_killed_worker_costs_one_attempt_counted_and_nothing_else(scene, tmp_p
     try:
         job = server.client.submit(job_spec(root / "cat.sqlite", tmp_path / "killed_worker.zarr"))
         victim = dask.worker_addresses["w1"]
-        started = starts.wait_on(victim, after=6)  # a chunk is running on w1, six others started before
-        time.sleep(0.05)
+        # a chunk is running on w1, six others started before; killed at once (a 20 m chunk takes a
+        # few tens of ms: any wait here may let it finish first)
+        started = starts.wait_on(victim, after=6)
         t_kill = time.time()
         dask.kill(dask.workers[1])
         st = job.wait(poll=0.2, timeout=240)
