@@ -34,17 +34,28 @@ class FileRef:
 
 @dataclass(frozen=True)
 class ChunkTask:
-    """One buffered tile and the files that feed it. Picklable; ``key`` is stable."""
+    """One buffered tile and the files that feed it. Picklable; ``key`` is stable.
+
+    ``split`` > 1: the tile is processed in ``split`` × ``split`` sub-windows (each with the full
+    buffer; see :meth:`windows`), so that no window holds more points than a worker's memory
+    allows; the tile is still written once, by this one task.
+    """
 
     ti: int
     tj: int
     tile_bounds: tuple[float, float, float, float]
     bounds: tuple[float, float, float, float]
     files: tuple[FileRef, ...]
+    split: int = 1
 
     @property
     def key(self) -> str:
         return f"t_{self.ti}_{self.tj}"
+
+    def windows(self) -> list[tuple[str, tuple, tuple, tuple[int, int]]]:
+        """(key, buffered box, box, (column, row from the south)) of each window the tile is processed in."""
+        return tile_windows(self.ti, self.tj, self.tile_bounds[2] - self.tile_bounds[0],
+                            self.bounds[2] - self.tile_bounds[2], self.split)
 
     @property
     def fingerprint(self) -> str:
@@ -53,6 +64,45 @@ class ChunkTask:
         for f in sorted(self.files, key=lambda f: f.path):
             h.update(f"{f.path}|{f.fingerprint}|{hashlib.sha1(f.crs_wkt.encode()).hexdigest()}\n".encode())
         return h.hexdigest()
+
+
+def tile_windows(ti: int, tj: int, tile: float, buffer: float, split: int = 1):
+    """The windows tile (ti, tj) is processed in: the tile itself, or ``split`` × ``split`` sub-windows
+    of side tile / split, each buffered by ``buffer``. Every reader of a window (direct or from the
+    scratch store) uses these very floats, so that their box tests agree to the last bit."""
+    t, b = float(tile), float(buffer)
+    x0, y0 = ti * t, tj * t
+    if split <= 1:
+        x1, y1 = (ti + 1) * t, (tj + 1) * t
+        return [(f"t_{ti}_{tj}", (x0 - b, y0 - b, x1 + b, y1 + b), (x0, y0, x1, y1), (0, 0))]
+    s = t / split
+    out = []
+    for c in range(split):
+        for a in range(split):
+            sx0, sy0 = x0 + a * s, y0 + c * s
+            sx1 = x0 + (a + 1) * s if a + 1 < split else (ti + 1) * t
+            sy1 = y0 + (c + 1) * s if c + 1 < split else (tj + 1) * t
+            out.append((f"t_{ti}_{tj}_s{a}_{c}", (sx0 - b, sy0 - b, sx1 + b, sy1 + b), (sx0, sy0, sx1, sy1), (a, c)))
+    return out
+
+
+def split_for(points: float, tile: float, buffer: float, limit: float, quantum: float) -> int:
+    """The smallest k such that each of the k × k sub-windows of a chunk reading ``points`` (spread
+    evenly over the buffered tile) reads at most ``limit`` points, among the k for which the
+    sub-window side tile / k is a whole multiple of ``quantum`` (every cell a stage bins on);
+    the finest such k when none is small enough. 1 when the chunk is within the limit."""
+    if not limit or points <= limit:
+        return 1
+    t, b = float(tile), float(buffer)
+    n = int(round(t / quantum)) if quantum > 0 else 1
+    if n < 2 or abs(n * quantum - t) > 1e-6 * t:
+        return 1
+    density = points / (t + 2 * b) ** 2
+    ks = [k for k in range(2, n + 1) if n % k == 0]
+    for k in ks:
+        if density * (t / k + 2 * b) ** 2 <= limit:
+            return k
+    return ks[-1] if ks else 1
 
 
 def file_boxes_in(records: Sequence[FileRecord], dst_crs: str, densify: int = 21) -> np.ndarray:
@@ -164,6 +214,8 @@ class Plan:
         self._tile_id = tile_id[order]
         self._file_idx = file_idx[order]
         self._width = width
+        self.chunk_points = 0.0  # see configure_split
+        self.split_quantum = 0.0
         self._index()
 
     def _index(self):
@@ -171,6 +223,69 @@ class Plan:
             self._starts = np.r_[0, np.nonzero(np.diff(self._tile_id))[0] + 1]
         else:
             self._starts = np.zeros(0, np.int64)
+        self._split = None
+        self._by_file = None
+
+    def configure_split(self, chunk_points: float, quantum: float) -> None:
+        """Chunks estimated to read more than ``chunk_points`` points are split into sub-windows
+        whose side is a whole multiple of ``quantum`` (see :func:`split_for`)."""
+        self.chunk_points = float(chunk_points or 0)
+        self.split_quantum = float(quantum or 0)
+        self._split = None
+
+    def _pair_points(self) -> np.ndarray:
+        """Per (tile, file) pair: the file's points expected in the tile's buffered box."""
+        sel = self._file_idx >= 0
+        out = np.zeros(len(self._tile_id))
+        if not sel.any():
+            return out
+        tid, fi = self._tile_id[sel], self._file_idx[sel]
+        ti, tj = self._tile_ij(tid)
+        t, b = self.layout.grid.tile, self.buffer
+        fb = self._boxes[fi]
+        w = np.clip(np.minimum(fb[:, 2], (ti + 1) * t + b) - np.maximum(fb[:, 0], ti * t - b), 0, None)
+        h = np.clip(np.minimum(fb[:, 3], (tj + 1) * t + b) - np.maximum(fb[:, 1], tj * t - b), 0, None)
+        area = (fb[:, 2] - fb[:, 0]) * (fb[:, 3] - fb[:, 1])
+        frac = np.where(area > 0, (w * h) / np.where(area > 0, area, 1.0), 1.0)
+        counts = np.array([max(0, r.point_count or 0) for r in self.records], np.float64)
+        out[sel] = counts[fi] * np.clip(frac, 0, 1)
+        return out
+
+    def tile_points(self) -> np.ndarray:
+        """Per planned chunk (in :meth:`tasks` order): the points it is expected to read."""
+        if not len(self._starts):
+            return np.zeros(0)
+        return np.add.reduceat(self._pair_points(), self._starts)
+
+    def splits(self) -> np.ndarray:
+        """Per planned chunk (in :meth:`tasks` order): its ``split`` (1: the tile in one window)."""
+        if self._split is None:
+            t = self.layout.grid.tile
+            self._split = np.array([split_for(p, t, self.buffer, self.chunk_points, self.split_quantum)
+                                    for p in self.tile_points()], np.int64) if self.chunk_points else \
+                np.ones(len(self._starts), np.int64)
+        return self._split
+
+    def file_windows(self, record_index: int) -> list[tuple[str, tuple]]:
+        """(window key, buffered box) of every window of this plan that file ``records[record_index]``
+        feeds: each chunk it feeds, or the sub-windows of a split chunk that its box meets."""
+        if self._by_file is None:
+            fi = self._file_idx
+            order = np.argsort(fi, kind="stable")
+            self._by_file = (order, np.searchsorted(fi[order], np.arange(len(self.records) + 1)))
+        order, starts = self._by_file
+        pairs = order[starts[record_index]:starts[record_index + 1]]
+        chunk_of_pair = np.searchsorted(self._starts, pairs, side="right") - 1
+        splits = self.splits()
+        fb = self._boxes[record_index]
+        t = self.layout.grid.tile
+        out = []
+        for p, c in zip(pairs, chunk_of_pair):
+            ti, tj = self._tile_ij(self._tile_id[p:p + 1])
+            for key, box, _, _ in tile_windows(int(ti[0]), int(tj[0]), t, self.buffer, int(splits[c])):
+                if not (fb[2] < box[0] or fb[0] > box[2] or fb[3] < box[1] or fb[1] > box[3]):
+                    out.append((key, box))
+        return out
 
     def _tile_ij(self, tile_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return self.layout.ti0 + tile_ids % self._width, self.layout.tj0 + tile_ids // self._width
@@ -235,7 +350,8 @@ class Plan:
         refs: dict[int, FileRef] = {}
         t = self.layout.grid.tile
         b = self.buffer
-        for s, e in zip(self._starts, ends):
+        splits = self.splits()
+        for k, (s, e) in enumerate(zip(self._starts, ends)):
             tid = int(self._tile_id[s])
             ti = self.layout.ti0 + tid % self._width
             tj = self.layout.tj0 + tid // self._width
@@ -251,7 +367,8 @@ class Plan:
                                   r.point_count)
                 files.append(ref)
             x0, y0, x1, y1 = ti * t, tj * t, (ti + 1) * t, (tj + 1) * t
-            yield ChunkTask(ti, tj, (x0, y0, x1, y1), (x0 - b, y0 - b, x1 + b, y1 + b), tuple(files))
+            yield ChunkTask(ti, tj, (x0, y0, x1, y1), (x0 - b, y0 - b, x1 + b, y1 + b), tuple(files),
+                            int(splits[k]))
 
 
 def catalog_extent(catalog: Catalog, crs: str) -> tuple[float, float, float, float]:

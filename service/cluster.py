@@ -1,15 +1,53 @@
 """The Dask side of a job: a LocalCluster of single-threaded worker processes, or a connection to
-a running scheduler, and how many chunks to keep in flight on it."""
+a running scheduler, and how many chunks to keep in flight on it.
+
+Local workers are forked from a *forkserver* (where the platform has one) that has already
+imported what a worker needs (:data:`WORKER_MODULES`): a worker then starts in a few
+milliseconds instead of spending a second and a half importing numpy, numba, zarr and
+pointmill, and the forkserver itself is single-threaded, so forking it is safe (unlike forking
+the driver, whose event-loop threads may hold locks). :func:`prestart` starts the forkserver
+early, so that its imports overlap with the job's planning.
+"""
 from __future__ import annotations
 
 import contextlib
+import logging
+import multiprocessing
 import os
 
 from pointmill.errors import ClusterError
 
+log = logging.getLogger(__name__)
+
+#: What the forkserver imports before forking workers (every module a chunk task imports)
+WORKER_MODULES = ("distributed", "pointmill.workers.preload")
+
+
+def start_method() -> str:
+    """``forkserver`` where the platform has it, else ``spawn`` (Dask's default)."""
+    return "forkserver" if "forkserver" in multiprocessing.get_all_start_methods() else "spawn"
+
+
+def prestart() -> bool:
+    """Start the forkserver local workers fork from, with :data:`WORKER_MODULES` preloaded (in the
+    background: it imports while this process plans). Idempotent; False where there is none."""
+    if start_method() != "forkserver":
+        return False
+    from multiprocessing import forkserver
+
+    try:
+        forkserver.set_forkserver_preload(list(WORKER_MODULES))
+        forkserver.ensure_running()
+    except Exception:  # noqa: BLE001 - Dask starts it itself, or spawns
+        log.debug("could not start the forkserver", exc_info=True)
+        return False
+    return True
+
 
 def make_local_cluster(n_workers: int | None = None, **kwargs):
-    """One single-threaded worker process per core (the pipeline is numpy-bound)."""
+    """One single-threaded worker process per core (the pipeline is numpy-bound), forked from the
+    preloaded forkserver (see the module's docstring)."""
+    import dask
     from distributed import LocalCluster
 
     opts = dict(n_workers=n_workers or os.cpu_count() or 1, threads_per_worker=1, processes=True,
@@ -17,17 +55,25 @@ def make_local_cluster(n_workers: int | None = None, **kwargs):
                 # no dashboard, and the scheduler's small HTTP server on a free port, not 8787
                 scheduler_kwargs={"dashboard": False, "dashboard_address": ":0"})
     opts.update(kwargs)
+    if not opts.get("processes", True):
+        return LocalCluster(**opts)
+    method = start_method()
+    if method == "forkserver":
+        prestart()
+    # the method is read whenever a nanny (re)starts its worker, so it stays set for the process
+    dask.config.set({"distributed.worker.multiprocessing-method": method})
     return LocalCluster(**opts)
 
 
-def connect(cleanup: contextlib.ExitStack, scheduler: str | None = None, n_workers: int | None = None):
+def connect(cleanup: contextlib.ExitStack, scheduler: str | None = None, n_workers: int | None = None,
+            **cluster_options):
     """A Dask client: of ``scheduler`` (``tcp://HOST:PORT``), or of a new LocalCluster; both are
     closed by ``cleanup``. Raises :class:`ClusterError` naming the scheduler when it cannot be reached."""
     from distributed import Client
 
     try:
         if scheduler is None:
-            cluster = cleanup.enter_context(make_local_cluster(n_workers))
+            cluster = cleanup.enter_context(make_local_cluster(n_workers, **cluster_options))
             return cleanup.enter_context(Client(cluster))
         return cleanup.enter_context(Client(scheduler, timeout="30s"))
     except OSError as exc:

@@ -69,6 +69,10 @@ def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=No
     from .jobs import run
     from .progress import ProgressDisplay
 
+    if scheduler is None:
+        from .cluster import prestart
+
+        prestart()  # the local workers' forkserver imports while the job is planned
     prepared = prepare_job(spec)
     print(f"job: {prepared.total} chunks of {spec.tile:g} m (buffer {prepared.context.buffer:g} m), "
           f"cell {spec.cell:g} m, CRS {spec.crs}, products {','.join(spec.products)} -> {spec.output}",

@@ -215,6 +215,8 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         plan = plan_chunks(catalog, layout, spec.crs, buffer, only_tiles=tiles, empty_tiles=empty_tiles)
         if geom is not None:
             plan.keep_meeting(geom)
+        # the morphology stage needs every point of its chunk at once: its chunks are never split
+        plan.configure_split(0 if "morphology" in spec.products else spec.chunk_points, split_quantum(spec))
         if plan.total == 0 and spec.mode in ("full", "replace", "resume"):
             raise SpecError([("area", f"the area {list(map(float, bbox))} holds no usable file of the catalogue "
                                       f"{spec.catalog}")])
@@ -294,6 +296,32 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
     for w in warnings:
         log.warning(w)
     return PreparedJob(spec, ctx, layout, plan, extras, record=record)
+
+
+def split_quantum(spec: JobSpec, ground_params=None) -> float:
+    """The least length that every cell a stage bins on divides (in metres, to the micrometre): a
+    sub-window's side must be a whole multiple of it, as a tile's is, so that its rasters line up
+    with the global grid."""
+    import math as _m
+
+    gp = ground_params if ground_params is not None else spec.ground.params()
+    cells = [spec.cell]
+    for name in ("cell", "cloth_resolution", "seed_cell"):
+        v = getattr(gp, name, None)
+        if isinstance(v, (int, float)) and v > 0:
+            cells.append(float(v))
+    noise = spec.noise_params()
+    if noise.enabled:
+        if noise.sor or noise.isolated:
+            cells.append(noise.sor_cell)
+        if noise.low or noise.high:
+            cells.append(noise.low_cell)
+    if "morphology" in spec.products:
+        cells.append(spec.morphology_params().cell)
+    q = 1
+    for c in cells:
+        q = _m.lcm(q, max(1, int(round(c * 1e6))))
+    return q / 1e6
 
 
 def _now() -> str:

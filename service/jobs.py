@@ -33,6 +33,10 @@ def run(spec, *, scheduler=None, client=None, n_workers=None, progress=None, rep
 
     spec = as_spec(spec)
     t0 = time.perf_counter()
+    if scheduler is None and client is None:
+        from .cluster import prestart
+
+        prestart()  # the local workers' forkserver imports while the job is planned
     if prepared is None:
         prepared = prepare_job(spec, limits=limits)
     report = run_job(spec, prepared=prepared, scheduler=scheduler, client=client, n_workers=n_workers,

@@ -46,7 +46,8 @@ log = logging.getLogger(__name__)
 RECORD_GROUP = "pointmill_ledger"
 # options that do not change what a tile holds (the inputs are in each chunk's fingerprint,
 # the grid and the layout are checked on their own)
-_NOT_PROCESSING = frozenset({"name", "output", "mode", "changed_since", "catalog", "area", "buffer"})
+_NOT_PROCESSING = frozenset({"name", "output", "mode", "changed_since", "catalog", "area", "buffer",
+                             "chunk_points"})  # chunk_points: how a tile is computed, not what it holds
 
 MODES_HELP = ("mode = 'resume' finishes it (tiles done from the same inputs are kept), 'incremental' recomputes "
               "the tiles changed since a scan, 'replace' deletes it and writes it anew")

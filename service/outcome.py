@@ -17,9 +17,11 @@ def worker_address() -> str | None:
         return None
 
 
-def execute_chunk(chunk_fn: Callable, task, context) -> dict:
+def execute_chunk(chunk_fn: Callable, task, context, extra: dict | None = None) -> dict:
     """Run one chunk on a worker and report the outcome as plain data.
 
+    ``extra`` (keyword arguments for ``chunk_fn``: the scratch store's ``bins`` and the files to
+    ``skip``) is passed only when given, so any ``chunk_fn(task, context)`` still works.
     Exceptions are caught here, on the worker, and turned into strings: exception types
     with custom constructors do not always survive pickling back to the client, and the
     retry decision needs the exception object itself.
@@ -27,7 +29,7 @@ def execute_chunk(chunk_fn: Callable, task, context) -> dict:
     t0 = time.perf_counter()
     worker = worker_address()
     try:
-        result = chunk_fn(task, context)
+        result = chunk_fn(task, context, **extra) if extra else chunk_fn(task, context)
     except Exception as exc:  # noqa: BLE001 - every failure becomes a ledger entry
         return {
             "ok": False, "worker": worker, "seconds": time.perf_counter() - t0,
@@ -35,7 +37,20 @@ def execute_chunk(chunk_fn: Callable, task, context) -> dict:
             "retryable": is_retryable(exc), "path": getattr(exc, "path", None),
             "traceback": traceback.format_exc(limit=20),
         }
-    return {"ok": True, "worker": worker, "seconds": time.perf_counter() - t0, "result": result}
+    return {"ok": True, "worker": worker, "seconds": time.perf_counter() - t0, "result": result,
+            "peak_rss_mb": peak_rss_mb()}
+
+
+def peak_rss_mb() -> float | None:
+    """The peak resident memory of this process so far (MiB), None where unknown."""
+    try:
+        import resource
+        import sys
+
+        r = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+        return r / (1 << 20) if sys.platform == "darwin" else r / 1024
+    except (ImportError, OSError):
+        return None
 
 
 def result_fields(result) -> dict:
@@ -52,4 +67,6 @@ def result_fields(result) -> dict:
         "timings": dict(get("timings", {}) or {}),
         "warnings": list(get("warnings", []) or []),
         "skipped_files": list(get("skipped_files", []) or []),
+        # files left out because they could not be read at run time: (path, reason)
+        "unreadable": list(get("unreadable", []) or []),
     }

@@ -72,6 +72,11 @@ class _Driver:
         self.t0 = clock()
         self.points_now = 0
         self.chunks_now = 0
+        self.prepass = None  # service.prepass.Prepass: each file decoded once (see attach_prepass)
+        self.pass_extras = False  # whether chunk_fn takes bins= and skip= (run_chunk does)
+        self.bad_files: dict[str, str] = {}  # path -> reason: files that could not be read at run time
+        self.lacking: dict[str, list[str]] = {}  # path -> chunks computed without it
+        self.peak_rss: dict[str, float] = {}  # worker -> its peak memory (MiB) seen after a chunk
 
     # -- main loop ------------------------------------------------------------------------
     def run(self):
@@ -201,7 +206,8 @@ class _Driver:
     def submit(self, a: Submit):
         task = self.tasks[a.key]
         self.ledger.start(a.key, getattr(task, "fingerprint", None))
-        fut = self.client.submit(execute_chunk, self.chunk_fn, task, self.ctx,
+        extra = self.chunk_extra(task)
+        fut = self.client.submit(execute_chunk, self.chunk_fn, task, self.ctx, *((extra,) if extra else ()),
                                  key=f"pointmill-{self.token}-{a.key}-{a.attempt}", pure=False, retries=0)
         self.futures[a.key] = fut
         self.by_future[fut.key] = a.key
@@ -209,6 +215,8 @@ class _Driver:
 
     def mark(self, a: MarkChunk):
         o = self.outcomes.pop(a.key, {})
+        if a.state in (ChunkState.DONE, ChunkState.EMPTY, ChunkState.FAILED):
+            self.chunk_finished(a.key, o)
         if a.state in (ChunkState.DONE, ChunkState.EMPTY):
             f = o.get("fields", {})
             self.ledger.finish(a.key, a.state, worker=o.get("worker"), points=f.get("points", 0),
@@ -237,6 +245,52 @@ class _Driver:
             self.ledger.mark(a.key, a.state)
         if a.state is not ChunkState.PENDING:
             self.tasks.pop(a.key, None)
+
+    # -- reading: the scratch store, files unreadable at run time, memory --------------------
+    def chunk_extra(self, task) -> dict | None:
+        """What the chunk task gets besides (task, context): the bin results of its files read from
+        the scratch store, and the files already found unreadable (left out without trying)."""
+        if not self.pass_extras:
+            return None
+        extra = {}
+        if self.prepass is not None:
+            bins = self.prepass.inputs(task)
+            if bins:
+                extra["bins"] = bins
+        skip = {f.path: self.bad_files[f.path] for f in getattr(task, "files", ()) if f.path in self.bad_files}
+        if skip:
+            extra["skip"] = skip
+        return extra or None
+
+    def chunk_finished(self, key: str, outcome: dict) -> None:
+        task = self.tasks.get(key)
+        if self.prepass is not None and task is not None:
+            self.prepass.finished(task)
+        worker, peak = outcome.get("worker"), outcome.get("peak_rss_mb")
+        if worker and peak:
+            self.peak_rss[worker] = max(self.peak_rss.get(worker, 0.0), float(peak))
+        for item in (outcome.get("fields") or {}).get("unreadable", []):
+            path, reason = (item if isinstance(item, (tuple, list)) else (item, ""))
+            self.bad_files.setdefault(str(path), str(reason))
+            self.lacking.setdefault(str(path), []).append(key)
+
+    def reading_report(self, report: JobReport) -> None:
+        """Files unreadable at run time make a succeeded job partial, naming them and the tiles
+        computed without them; the scratch store's figures and the workers' peak memory go to extras."""
+        if self.lacking:
+            report.extras["unreadable_files"] = [
+                {"path": p, "reason": self.bad_files.get(p, ""), "tiles": sorted(keys)}
+                for p, keys in sorted(self.lacking.items())]
+            if report.state is JobState.SUCCEEDED:
+                n = sum(len(v) for v in self.lacking.values())
+                report.state = JobState.PARTIAL
+                report.error = (f"{len(self.lacking)} input file(s) could not be read and were left out of the "
+                                f"{n} tile(s) they feed: " + "; ".join(
+                                    f"{p} ({self.bad_files.get(p, '')})" for p in sorted(self.lacking))[:2000])
+        if self.prepass is not None:
+            report.extras["scratch"] = self.prepass.summary()
+        if self.peak_rss:
+            report.extras["worker_peak_mb"] = {w: round(v, 1) for w, v in sorted(self.peak_rss.items())}
 
     # -- reporting -------------------------------------------------------------------------
     def snapshot(self) -> Progress:
@@ -268,19 +322,24 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
             progress: Callable[[Progress], None] | None = None, cancel: threading.Event | None = None,
             stop: threading.Event | None = None, max_in_flight: int | None = None, max_attempts: int = 3,
             policy: RetryPolicy | None = None, chunk_fn: Callable | None = None, n_workers: int | None = None,
-            progress_interval: float = 0.5, clock: Callable[[], float] = time.monotonic) -> JobReport:
+            progress_interval: float = 0.5, clock: Callable[[], float] = time.monotonic, scratch: bool = True,
+            scratch_bytes: float | None = None) -> JobReport:
     """Run one job to its end on Dask and return its report.
 
     ``prepared`` defaults to ``service.job.prepare_job(spec)`` and ``chunk_fn`` to
     ``workers.pipeline.run_chunk``. With neither ``client`` nor ``scheduler`` a LocalCluster
     of ``n_workers`` (default: one per core) single-threaded processes is started and closed.
     ``cancel`` ends the job as ``cancelled``; ``stop`` halts it without a final state (the
-    report's state stays ``running``) so that it can be resumed from ``ledger``.
+    report's state stays ``running``) so that it can be resumed from ``ledger``. With ``scratch``
+    (and the default ``chunk_fn``, and an output on a file system), each file feeding several
+    chunks is decoded once into a scratch store beside the output (:mod:`service.prepass`),
+    holding at most ``scratch_bytes`` of blocks waiting to be read.
     """
     if prepared is None:
         from .job import prepare_job
 
         prepared = prepare_job(spec)
+    default_fn = chunk_fn is None
     if chunk_fn is None:
         from pointmill.workers.pipeline import run_chunk as chunk_fn
     if policy is None:
@@ -298,6 +357,7 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
         drv = _Driver(prepared=prepared, client=client, ledger=ledger, chunk_fn=chunk_fn, machine=machine,
                       progress=progress, cancel=cancel, stop=stop, progress_interval=progress_interval,
                       clock=clock, resize=max_in_flight is None)
+        attach_prepass(drv, prepared, cleanup, enabled=default_fn and scratch, budget=scratch_bytes)
         try:
             drv.run()
         except Exception as exc:  # the task stream or the cluster failed: the job fails, in-flight work stops
@@ -309,6 +369,7 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
                     log.exception("while aborting")
                     drv.final = FinishJob(JobState.FAILED, f"{type(exc).__name__}: {exc}")
         report = drv.report()
+        drv.reading_report(report)
         finish = getattr(prepared, "finish", None)  # the mosaic's overviews, after every tile is written
         if finish is not None and report.state in (JobState.SUCCEEDED, JobState.PARTIAL):
             try:
@@ -317,3 +378,24 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
                 log.exception("overviews failed")
                 report.state, report.error = JobState.FAILED, f"overviews: {type(exc).__name__}: {exc}"
         return report
+
+
+def attach_prepass(drv: _Driver, prepared, cleanup: contextlib.ExitStack, *, enabled: bool = True,
+                   budget: float | None = None) -> None:
+    """Give the driver its scratch store (when ``enabled`` and the job's output is on a file system),
+    removed by ``cleanup``; chunk tasks of the default chunk function then get ``bins`` and ``skip``."""
+    drv.pass_extras = enabled
+    if not enabled or getattr(prepared, "plan", None) is None:
+        return
+    from .prepass import Prepass, remove_stale, scratch_root
+
+    output = prepared.spec.output
+    if scratch_root(output, drv.token) is None:
+        return
+    try:
+        remove_stale(output)
+        drv.prepass = Prepass(prepared, drv.client, drv.token, ledger=drv.ledger, budget=budget)
+    except OSError as exc:  # no room beside the output: every chunk reads its files itself
+        log.warning("no scratch store beside %s (%s): files feeding several chunks are decoded by each", output, exc)
+        return
+    cleanup.callback(drv.prepass.close)

@@ -225,6 +225,9 @@ class JobSpec(_Strict):
     dsm: DsmSpec = Field(default_factory=DsmSpec)
     dtm: DtmSpec = Field(default_factory=DtmSpec)
     morphology: dict[str, Any] = Field(default_factory=dict)
+    chunk_points: int = Field(5_000_000, ge=10_000, le=2_000_000_000, description=(
+        "a chunk expected to read more points than this is processed in sub-windows of its tile, one after "
+        "the other, so that a worker's memory stays bounded (the tile is still written once, and the same)"))
     grid_dir: str | None = Field(None, description="folder of PROJ grids (geoids) to use")
     helmert: list[HelmertSpec] = Field(default_factory=list,
                                        description="user Helmert transformations, per source CRS")

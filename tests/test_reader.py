@@ -48,6 +48,12 @@ def test_corrupt_laz_is_refused_naming_the_file(one_tile, damage):
         path.write_bytes(bytes(data))
     else:
         path.write_bytes(bytes(data[: start + (len(data) - start) // 3]))
+    from pointmill.workers.las import LasSource
+
     with pytest.raises(UnreadableFileError) as e:
-        read_chunk(task, "EPSG:25832", cache=FileCache(1 << 20))
+        LasSource().read(str(path))
     assert str(path) in str(e.value)
+    # a chunk leaves the file out (one bad file never costs the tile) and names it with the reason
+    chunk, stats = read_chunk(task, "EPSG:25832", cache=FileCache(1 << 20))
+    assert len(chunk) == 0
+    assert stats["skipped"] == [(str(path), str(e.value))]

@@ -132,6 +132,8 @@ def test_all_chunks_written_and_recorded(client, tmp_path):
     assert sum(rep.workers.values()) == 12
     assert rep.warnings == [{"chunk": tasks[3].key, "message": "few ground points"}]
     assert rep.skipped_files == [{"chunk": tasks[4].key, "path": "/data/x.laz", "reason": "no CRS"}]
+    peaks = rep.extras.pop("worker_peak_mb")  # each worker's peak memory, from its chunks' outcomes
+    assert set(peaks) == set(rep.workers) and all(50 < v < 100_000 for v in peaks.values())
     assert rep.extras == {"transform_ops": ["noop"]}
     d = rep.to_dict()
     assert d["state"] == "succeeded" and type(rep).from_dict(d) == rep

@@ -76,8 +76,15 @@ class LasSource(PointSource):
         return True
 
     def read(self, path: str, box=None) -> tuple[FilePoints, int]:
-        parts = []
-        n_read = 0
+        parts, n_read = [], 0
+        for part, n in self.parts(path, box):
+            n_read += n
+            if len(part):
+                parts.append(part)
+        return FilePoints.concat(parts), n_read
+
+    def parts(self, path: str, box=None):
+        """The file streamed: (points kept of one ``chunk_iterator`` step, points decoded in it)."""
         try:
             with laspy.open(path, laz_backend=laz_backend()) as reader:
                 if reader.header.are_points_compressed:
@@ -86,13 +93,9 @@ class LasSource(PointSource):
                                                         "(pip install 'laspy[lazrs]')")
                     check_laz_chunk_table(path, reader.header)
                 for pts in reader.chunk_iterator(READ_CHUNK):
-                    n_read += len(pts)
-                    part = FilePoints.kept(pts.x, pts.y, pts.z, pts.classification, pts.return_number,
-                                           pts.number_of_returns, _withheld(pts), box)
-                    if len(part):
-                        parts.append(part)
+                    yield (FilePoints.kept(pts.x, pts.y, pts.z, pts.classification, pts.return_number,
+                                           pts.number_of_returns, _withheld(pts), box), len(pts))
         except UnreadableFileError:
             raise
         except (OSError, ValueError, RuntimeError, laspy.errors.LaspyException) as exc:
             raise UnreadableFileError(path, f"cannot decode points: {type(exc).__name__}: {exc}") from exc
-        return FilePoints.concat(parts), n_read

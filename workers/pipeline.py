@@ -12,13 +12,14 @@ import logging
 import os
 import socket
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
 
 from pointmill.catalog.grid import MosaicLayout
 from pointmill.catalog.plan import ChunkTask
+from pointmill.errors import UnreadableFileError
 
 from . import raster
 from .chunk import CLASS_GROUND, CLASS_NOISE, PointChunk
@@ -51,10 +52,11 @@ class JobContext:
     # apply exactly these and never plan one of their own
     transforms: tuple = ()
     mosaic_id: str = ""  # pointmill:mosaic_id of the mosaic this context writes (from create_mosaic)
+    window_tile: float | None = None  # side of the window processed, when a tile is split into sub-windows
 
     @property
     def window(self) -> raster.RasterWindow:
-        return raster.RasterWindow(self.layout.grid.tile, self.layout.grid.cell, self.buffer)
+        return raster.RasterWindow(self.window_tile or self.layout.grid.tile, self.layout.grid.cell, self.buffer)
 
 
 @dataclass
@@ -69,6 +71,7 @@ class ChunkResult:
     points_read: int = 0
     worker: str = ""
     transforms: dict[str, str] = field(default_factory=dict)
+    unreadable: list[tuple[str, str]] = field(default_factory=list)  # files left out: (path, reason)
 
 
 @dataclass
@@ -80,13 +83,12 @@ class ChunkProducts:
     timings: dict[str, float]
 
 
-def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
-    """Every stage between reading and writing, on an in-memory chunk (pure: no I/O)."""
+def classify_points(chunk: PointChunk, ctx: JobContext):
+    """The noise and ground stages: (classes, valid (not noise), ground, timings) of every point."""
     from pointmill.workers.ground import classify_ground
     from pointmill.workers.noise import classify_noise
 
     t = {}
-    win = ctx.window
     tic = time.perf_counter()
     cls = chunk.classification.copy()
     if len(chunk) and getattr(ctx.noise_params, "enabled", True):
@@ -105,6 +107,13 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     cls[ground] = CLASS_GROUND
     cls[valid & ~ground & (cls == CLASS_GROUND)] = 1  # a file's ground the filter rejected
     t["ground"] = time.perf_counter() - tic
+    return cls, valid, ground, t
+
+
+def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
+    """Every stage between reading and writing, on an in-memory chunk (pure: no I/O)."""
+    win = ctx.window
+    cls, valid, ground, t = classify_points(chunk, ctx)
 
     layers: dict[str, np.ndarray] = {}
     tic = time.perf_counter()
@@ -179,27 +188,180 @@ def _writer(ctx: JobContext) -> MosaicWriter:
     return w
 
 
-def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
-    """Read, process and write one chunk. Raises on failure (the runner retries)."""
+def run_chunk(task: ChunkTask, ctx: JobContext, bins: dict | None = None, skip: dict | None = None) -> ChunkResult:
+    """Read, process and write one chunk. Raises on failure (the runner retries).
+
+    ``bins`` (file id → what the scratch store's bin task returned) and ``skip`` ({path: reason}
+    of files known to be unreadable) are passed on to :func:`~workers.reader.read_chunk`. A file
+    that cannot be read is left out (listed in ``skipped_files``, with a warning) rather than
+    failing the tile. A chunk with ``split`` > 1 is processed in sub-windows (:func:`_split_layers`)
+    and written once.
+    """
     t0 = time.perf_counter()
-    chunk, stats = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms)
-    t_read = time.perf_counter() - t0
-    n_tile = int(chunk.in_tile().sum()) if len(chunk) else 0
-    if len(chunk):
-        prod = process_points(chunk, ctx)
-        layers, timings = prod.layers, prod.timings
-    else:
-        layers, timings = _empty_layers(ctx), {}
-    tic = time.perf_counter()
-    tiles = crop_tile(ctx, layers)
-    _writer(ctx).write_tile(task.ti, task.tj, tiles)
-    timings["write"] = time.perf_counter() - tic
-    timings["read"] = t_read
+    timings: dict[str, float] = {}
+    skipped: dict[str, str] = {}
+    stats = {"points_read": 0, "transforms": {}}
+    windows = task.windows()
+    local = None
+    try:
+        if len(windows) == 1:
+            chunk, st = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms, bins=bins, skip=skip)
+            timings["read"] = time.perf_counter() - t0
+            _merge_stats(stats, skipped, st)
+            n_tile = int(chunk.in_tile().sum()) if len(chunk) else 0
+            if len(chunk):
+                prod = process_points(chunk, ctx)
+                layers = prod.layers
+                timings.update(prod.timings)
+            else:
+                layers = _empty_layers(ctx)
+            del chunk
+        else:
+            bins, local = _bin_locally(task, ctx, dict(bins or {}), skip or {}, timings)
+            layers, n_tile = _split_layers(task, ctx, windows, bins, skip, timings, stats, skipped)
+        tic = time.perf_counter()
+        tiles = crop_tile(ctx, layers)
+        _writer(ctx).write_tile(task.ti, task.tj, tiles)
+        timings["write"] = time.perf_counter() - tic
+    finally:
+        if local is not None:
+            import shutil
+
+            shutil.rmtree(local, ignore_errors=True)
+    _drop_blocks(bins, windows, local)
+    warnings = [f"{path} could not be read and was left out of this tile: {reason}" for path, reason in skipped.items()]
     return ChunkResult(
         key=task.key, points=n_tile, seconds=time.perf_counter() - t0,
         status="done" if n_tile else "empty", timings=timings, points_read=stats["points_read"],
         worker=f"{socket.gethostname()}:{os.getpid()}", transforms=stats["transforms"],
+        warnings=warnings, skipped_files=list(skipped.items()), unreadable=list(skipped.items()),
     )
+
+
+def _merge_stats(stats: dict, skipped: dict, st: dict) -> None:
+    stats["points_read"] += st["points_read"] + st.get("from_scratch", 0)
+    stats["transforms"].update(st["transforms"])
+    for path, reason in st["skipped"]:
+        skipped.setdefault(path, reason)
+
+
+def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings: dict, stats: dict,
+                  skipped: dict) -> tuple[dict[str, np.ndarray], int]:
+    """The buffered layers of a tile computed one sub-window at a time, equal to a whole-tile run.
+
+    The tile's buffered box is partitioned among the sub-windows (each owns its part of the tile,
+    and the border ones the adjacent part of the buffer); each reads its part plus the full
+    buffer around it, so the noise and ground classes of the points it owns are those of a
+    whole-tile run. Its owned points then go into the tile's DSM (highest per cell: exact in any
+    order) and its owned ground points, thinned (per square of the global grid, so exactly as a
+    whole run thins them), into the TIN of the whole tile, built once at the end. Memory: one
+    sub-window's points, the tile's rasters and the thinned ground.
+    """
+    win = ctx.window  # the whole tile's window
+    ox, oy = task.tile_bounds[0], task.tile_bounds[1]
+    want_dsm = bool({"dsm", "chm"} & set(ctx.products))
+    want_dtm = bool({"dtm", "chm"} & set(ctx.products))
+    k = task.split
+    high = np.full(win.shape, np.nan)
+    gx, gy, gz = [], [], []
+    n_tile = 0
+    seen = False
+    for key, bounds, tile_bounds, (a, c) in windows:
+        tic = time.perf_counter()
+        chunk, st = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms, bins=bins,
+                               window=(key, bounds, tile_bounds), skip=skip)
+        _add(timings, "read", time.perf_counter() - tic)
+        _merge_stats(stats, skipped, st)
+        if not len(chunk):
+            continue
+        seen = True
+        wctx = replace(ctx, window_tile=tile_bounds[2] - tile_bounds[0])
+        n_tile += int(chunk.in_tile().sum())
+        cls, valid, ground, t = classify_points(chunk, wctx)
+        for name, v in t.items():
+            _add(timings, name, v)
+        tic = time.perf_counter()
+        dx, dy = tile_bounds[0] - ox, tile_bounds[1] - oy  # exact: both are whole multiples of the cells
+        x, y = chunk.x + dx, chunk.y + dy  # local to the tile's corner, as a whole-tile read gives them
+        own = np.ones(len(chunk), bool)
+        if a > 0:
+            own &= x >= dx
+        if a < k - 1:
+            own &= x < tile_bounds[2] - ox
+        if c > 0:
+            own &= y >= dy
+        if c < k - 1:
+            own &= y < tile_bounds[3] - oy
+        if want_dsm:
+            v = own & valid
+            high = np.fmax(high, raster.highest(win, x[v], y[v], chunk.z[v]))
+        if want_dtm:
+            g = own & ground
+            if ctx.dtm_thin > 0 and g.any():
+                tx, ty, tz = raster.thin_nearest_centre(x[g], y[g], chunk.z[g], ctx.dtm_thin * win.cell)
+            else:
+                tx, ty, tz = x[g], y[g], chunk.z[g]
+            gx.append(tx)
+            gy.append(ty)
+            gz.append(tz)
+        _add(timings, "dsm", time.perf_counter() - tic)
+        del chunk, x, y, cls, valid, ground
+    if not seen:  # no point anywhere in the buffered box: as a whole-tile run, empty layers
+        return _empty_layers(ctx), 0
+    layers: dict[str, np.ndarray] = {}
+    tic = time.perf_counter()
+    if want_dsm:
+        layers["dsm"] = raster.fill_small_holes(high, ctx.dsm_fill_holes)
+    _add(timings, "dsm", time.perf_counter() - tic)
+    tic = time.perf_counter()
+    if want_dtm:
+        cat = [np.concatenate(v) if v else np.empty(0) for v in (gx, gy, gz)]
+        d = raster.dtm(win, *cat, max_edge=ctx.dtm_max_edge, fill=ctx.dtm_fill, margin=3 * win.cell,
+                       thin=ctx.dtm_thin)
+        layers["dtm"] = d.z
+        layers[DTM_FILLED] = d.filled
+    _add(timings, "dtm", time.perf_counter() - tic)
+    if want_dsm and want_dtm:
+        layers["chm"] = raster.chm(layers["dsm"], layers["dtm"])
+    return layers, n_tile
+
+
+def _add(d: dict, k: str, v: float) -> None:
+    d[k] = d.get(k, 0.0) + v
+
+
+def _bin_locally(task: ChunkTask, ctx: JobContext, bins: dict, skip: dict, timings: dict):
+    """A split chunk's files that no bin task has binned, decoded once into a private scratch folder
+    (rather than once per sub-window): (bins including them, that folder)."""
+    import tempfile
+
+    from .scratch import BinTask, bin_file
+
+    todo = [f for f in task.files if f.id not in bins and f.path not in skip and not f.is_copc]
+    if not todo:
+        return bins, None
+    tic = time.perf_counter()
+    root = tempfile.mkdtemp(prefix=f"pointmill-{task.key}-")
+    wins = tuple((k, b) for k, b, _, _ in task.windows())
+    for ref in todo:
+        try:
+            bins[ref.id] = bin_file(BinTask(ref, wins, root), ctx.crs_wkt, ctx.transforms)
+        except UnreadableFileError as exc:
+            bins[ref.id] = {"ok": False, "path": ref.path, "error": str(exc)}
+    _add(timings, "read", time.perf_counter() - tic)
+    return bins, root
+
+
+def _drop_blocks(bins, windows, local) -> None:
+    """This chunk's blocks in the job's scratch store, once its tile is written (nobody else reads them)."""
+    if not bins:
+        return
+    from .scratch import drop_block
+
+    for res in bins.values():
+        if isinstance(res, dict) and res.get("ok") and (local is None or not str(res.get("dir", "")).startswith(local)):
+            for key, *_ in windows:
+                drop_block(res, key)
 
 
 def _empty_layers(ctx: JobContext) -> dict[str, np.ndarray]:

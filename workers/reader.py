@@ -19,6 +19,7 @@ from pointmill.errors import CRSError, UnreadableFileError
 
 from .chunk import PointChunk
 from .las import LasSource
+from .scratch import read_block
 from .source import FIELDS, FilePoints, PointSource, in_box
 
 log = logging.getLogger(__name__)
@@ -89,7 +90,7 @@ class FileCache:
             self._bytes = 0
 
 
-CACHE = FileCache(1 << 30)
+CACHE = FileCache(256 << 20)  # decoded small files; the scratch store spares most re-decoding
 
 _SAME: dict[tuple[str, str], bool] = {}
 
@@ -114,11 +115,11 @@ def read_file_points(ref: FileRef, box, mosaic_crs: str, plan=None, *, cache: Fi
     """
     from pointmill.catalog.transform import apply_transform
 
-    if plan is not None and plan.noop:
-        plan = None
     if plan is None and not _same_crs(ref.crs_wkt, mosaic_crs):
         raise CRSError(f"{ref.path}: no transformation was planned from its CRS to the mosaic CRS "
                        f"(the job's context lists one per source CRS)")
+    if plan is not None and plan.noop:  # planned as nothing to do (e.g. a compound CRS onto its horizontal part)
+        plan = None
     try:
         nb = box if plan is None else plan.source_bounds(box)
     except CRSError as exc:
@@ -149,31 +150,63 @@ def read_file_points(ref: FileRef, box, mosaic_crs: str, plan=None, *, cache: Fi
 
 
 def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: FileCache | None = CACHE,
-               sources=None) -> tuple[PointChunk, dict]:
+               sources=None, bins=None, window=None, skip=None) -> tuple[PointChunk, dict]:
     """Every point of ``task``'s buffered box from all its files, as a local-coordinate :class:`PointChunk`.
 
     ``transforms`` maps each source CRS (a file's ``crs_wkt``) to the plan chosen for it when
-    the job was prepared. Raises :class:`UnreadableFileError` naming the file when one cannot be
-    decoded, :class:`CRSError` naming it when its points cannot be transformed. Returns the chunk
-    and read statistics (points read, per-file operation applied).
+    the job was prepared. ``window`` (key, buffered box, box; one of ``task.windows()``) reads
+    one sub-window instead of the whole tile. ``bins`` maps file ids to what the scratch store's
+    bin task returned for them (:mod:`workers.scratch`): those files are read from their blocks,
+    not decoded again. A file that cannot be decoded (or whose bin task failed), and every file
+    of ``skip`` ({path: reason}), is left out and listed in the statistics' ``skipped`` as
+    (path, reason), so that one bad file never costs the chunk; a file whose points cannot be
+    transformed raises :class:`CRSError` naming it. Returns the chunk and read statistics
+    (points read, per-file operation applied, skipped files).
     """
-    ox, oy = task.tile_bounds[0], task.tile_bounds[1]
+    if window is None:
+        bounds, tile_bounds, wkey = task.bounds, task.tile_bounds, task.key
+    else:
+        wkey, bounds, tile_bounds = window[0], window[1], window[2]
+    ox, oy = tile_bounds[0], tile_bounds[1]
     plans = dict(transforms or {})
     parts = []
-    stats = {"points_read": 0, "transforms": {}}
+    stats = {"points_read": 0, "transforms": {}, "skipped": [], "from_scratch": 0}
+    skip = skip or {}
     for ref in task.files:
+        if ref.path in skip:
+            stats["skipped"].append((ref.path, skip[ref.path]))
+            continue
         plan = plans.get(ref.crs_wkt)
-        pts, n_read = read_file_points(ref, task.bounds, mosaic_crs, plan, cache=cache, sources=sources)
-        stats["points_read"] += n_read
+        binned = bins.get(ref.id) if bins else None
+        if binned is not None and binned.get("ok") and wkey not in binned.get("windows", ()):
+            binned = None  # binned for other windows only (e.g. this chunk was thought done): read it here
+        if binned is not None:
+            if not binned.get("ok"):
+                stats["skipped"].append((ref.path, binned.get("error") or "its bin task failed"))
+                continue
+            try:
+                pts = read_block(binned, wkey, ref.path)
+            except UnreadableFileError as exc:
+                stats["skipped"].append((ref.path, str(exc)))
+                continue
+            stats["from_scratch"] += len(pts)
+        else:
+            try:
+                pts, n_read = read_file_points(ref, bounds, mosaic_crs, plan, cache=cache, sources=sources)
+            except UnreadableFileError as exc:
+                stats["skipped"].append((ref.path, str(exc)))
+                continue
+            stats["points_read"] += n_read
         if plan is not None and not plan.noop:
             stats["transforms"][ref.path] = plan.pipeline
         if pts is not None and len(pts):
             parts.append(pts)
     if not parts:
-        return PointChunk.empty((ox, oy), task.bounds, task.tile_bounds, mosaic_crs), stats
-    cat = {f: np.concatenate([getattr(p, f) for p in parts]) for f in FIELDS}
+        return PointChunk.empty((ox, oy), bounds, tile_bounds, mosaic_crs), stats
+    cat = {f: np.concatenate([getattr(p, f) for p in parts]) if len(parts) > 1 else getattr(parts[0], f)
+           for f in FIELDS}
     x = cat["x"] - ox  # new arrays: local float64 offsets from the tile corner
     y = cat["y"] - oy
     chunk = PointChunk(x, y, cat["z"], cat["classification"], cat["return_number"], cat["number_of_returns"],
-                       (ox, oy), task.bounds, task.tile_bounds, mosaic_crs)
+                       (ox, oy), bounds, tile_bounds, mosaic_crs)
     return chunk, stats

@@ -95,5 +95,10 @@ class PointSource:
         """
         raise NotImplementedError
 
+    def parts(self, path: str, box=None):
+        """The points of :meth:`read` in pieces, as (points, points decoded) pairs, so that a whole file
+        can be streamed in bounded memory; sources that cannot stream yield one piece."""
+        yield self.read(path, box)
+
     def __repr__(self) -> str:
         return f"<{type(self).__name__} {self.name}>"
