@@ -127,11 +127,31 @@ def run_child(cmd: list[str], env=None) -> dict:
         t.start()
     _, status, ru = os.wait4(p.pid, 0)
     wall = time.perf_counter() - t0
+    cpu, peak = ru.ru_utime + ru.ru_stime, ru.ru_maxrss
+    # descendants that outlived the child (a forkserver, its workers) were re-parented to this
+    # process (a subreaper): reap them too, so that their cpu time counts
+    while True:
+        try:
+            _, _, r = os.wait4(-1, 0)
+        except ChildProcessError:
+            break
+        cpu += r.ru_utime + r.ru_stime
+        peak = max(peak, r.ru_maxrss)
     for t in ts:
         t.join()
     p.returncode = os.waitstatus_to_exitcode(status)
-    return {"wall": wall, "cpu": ru.ru_utime + ru.ru_stime, "peak_mb": ru.ru_maxrss / 1024, "rc": p.returncode,
+    return {"wall": wall, "cpu": cpu, "peak_mb": peak / 1024, "rc": p.returncode,
             "stdout": bufs["out"].decode(errors="replace"), "stderr": bufs["err"].decode(errors="replace")}
+
+
+def become_subreaper() -> bool:
+    """Make orphaned descendants children of this process (Linux), so their rusage is reaped here."""
+    try:
+        import ctypes
+
+        return ctypes.CDLL(None, use_errno=True).prctl(36, 1, 0, 0, 0) == 0  # PR_SET_CHILD_SUBREAPER
+    except (OSError, AttributeError):
+        return False
 
 
 def main(argv=None) -> int:
@@ -146,6 +166,9 @@ def main(argv=None) -> int:
     ap.add_argument("--keep", action="store_true", help="keep --work (default: removed when it was a temp dir)")
     args = ap.parse_args(argv)
 
+    if not become_subreaper():
+        print("bench_real: cannot become a subreaper: cpu time of orphaned descendants is not counted",
+              file=sys.stderr)
     data = Path(args.data)
     if not (data / "lasr").is_dir() or not (data / "ign").is_dir():
         print(f"bench_real: {data} has no lasr/ and ign/ folders (../shared/data is not part of the project)",

@@ -81,22 +81,40 @@ def _flat_index(x, y, x0, y1, cell, h, w):
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _extreme_per_cell(x, y, z, x0, y1, cell, h, w, sign, out):
+    """out[cell] = max (sign 1) or min (sign −1) of z over the points in it, binned as
+    :meth:`RasterWindow.cell_index` bins (NaN propagates, as with ``np.maximum.at``)."""
+    for i in range(x.shape[0]):
+        c = np.floor((x[i] - x0) / cell)
+        r = np.floor((y1 - y[i]) / cell)
+        if not (r >= 0 and r < h and c >= 0 and c < w):
+            continue
+        k = int(r) * w + int(c)
+        o = out[k]
+        v = z[i]
+        if o != o:
+            continue
+        if v != v or sign * v > sign * o:
+            out[k] = v
+
+
 def highest(win: RasterWindow, x, y, z) -> np.ndarray:
     """Highest z per cell (NaN where a cell holds no point)."""
-    row, col, inside = win.cell_index(x, y)
     h, w = win.shape
     flat = np.full(h * w, -np.inf)
-    np.maximum.at(flat, row[inside] * w + col[inside], z[inside])
+    _extreme_per_cell(np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(z, np.float64),
+                      float(win.x0), float(win.y1), float(win.cell), h, w, 1.0, flat)
     flat[np.isneginf(flat)] = np.nan
     return flat.reshape(h, w)
 
 
 def lowest(win: RasterWindow, x, y, z) -> np.ndarray:
     """Lowest z per cell (NaN where a cell holds no point)."""
-    row, col, inside = win.cell_index(x, y)
     h, w = win.shape
     flat = np.full(h * w, np.inf)
-    np.minimum.at(flat, row[inside] * w + col[inside], z[inside])
+    _extreme_per_cell(np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(z, np.float64),
+                      float(win.x0), float(win.y1), float(win.cell), h, w, -1.0, flat)
     flat[np.isposinf(flat)] = np.nan
     return flat.reshape(h, w)
 

@@ -67,19 +67,13 @@ class CellGrid:
     def reduce_min(self, z: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         """Lowest z per cell (NaN where the cell holds no point, or no point of ``mask``)."""
         out = np.full(self.nrows * self.ncols, np.inf)
-        if mask is None:
-            np.minimum.at(out, self.flat, z)
-        else:
-            np.minimum.at(out, self.flat[mask], z[mask])
+        _scatter_extreme(self.flat, np.asarray(z, np.float64), _mask_or_all(mask, len(self.flat)), -1.0, out)
         out[np.isinf(out)] = np.nan
         return out.reshape(self.shape)
 
     def reduce_max(self, z: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         out = np.full(self.nrows * self.ncols, -np.inf)
-        if mask is None:
-            np.maximum.at(out, self.flat, z)
-        else:
-            np.maximum.at(out, self.flat[mask], z[mask])
+        _scatter_extreme(self.flat, np.asarray(z, np.float64), _mask_or_all(mask, len(self.flat)), 1.0, out)
         out[np.isinf(out)] = np.nan
         return out.reshape(self.shape)
 
@@ -92,6 +86,25 @@ class CellGrid:
         remaining weights renormalised (NaN only if all four are NaN)."""
         return _bilinear(np.ascontiguousarray(grid, np.float64), np.asarray(x, np.float64),
                          np.asarray(y, np.float64), self.cell, float(self.col0), float(self.row0))
+
+
+def _mask_or_all(mask, n: int) -> np.ndarray:
+    return np.ones(n, np.bool_) if mask is None else np.asarray(mask, np.bool_)
+
+
+@numba.njit(cache=True, nogil=True)
+def _scatter_extreme(flat, z, mask, sign, out):
+    """``np.maximum.at(out, flat[mask], z[mask])`` (sign 1) or ``np.minimum.at`` (sign −1), NaN propagating."""
+    for i in range(flat.shape[0]):
+        if not mask[i]:
+            continue
+        k = flat[i]
+        o = out[k]
+        v = z[i]
+        if o != o:
+            continue
+        if v != v or sign * v > sign * o:
+            out[k] = v
 
 
 @numba.njit(cache=True, nogil=True)
