@@ -64,9 +64,11 @@ def build_lasr(data: Path, out: Path) -> list[Path]:
     return paths
 
 
-def build_ign(data: Path, out: Path, nx: int = 4, ny: int = 4, dx: float = 150.0, dy: float = 100.0) -> list[Path]:
-    """The six IGN tiles copied ``nx`` × ``ny`` times, shifted by whole multiples of (dx, dy) metres
-    through their integer coordinates (so every copy decodes to exactly shifted points)."""
+def build_ign(data: Path, out: Path, nx: int = 4, ny: int = 4, dx: float = 150.0, dy: float = 100.0,
+              i0: int = 0, j0: int = 0) -> list[Path]:
+    """The six IGN tiles copied ``nx`` × ``ny`` times (copy (i, j) for i in i0 … i0 + nx − 1, j
+    likewise), shifted by (i·dx, j·dy) metres through their integer coordinates (so every copy
+    decodes to exactly shifted points)."""
     import laspy
     import numpy as np
 
@@ -75,9 +77,9 @@ def build_ign(data: Path, out: Path, nx: int = 4, ny: int = 4, dx: float = 150.0
     for name in IGN_TILES:
         src = data / "ign" / name
         las = None
-        for i in range(nx):
-            for j in range(ny):
-                dst = out / f"{src.stem}_c{i}{j}.laz"
+        for i in range(i0, i0 + nx):
+            for j in range(j0, j0 + ny):
+                dst = out / (f"{src.stem}_c{i}{j}.laz" if (i0, j0) == (0, 0) else f"{src.stem}_c{i}_{j}.laz")
                 paths.append(dst)
                 if dst.exists():
                     continue
@@ -90,6 +92,26 @@ def build_ign(data: Path, out: Path, nx: int = 4, ny: int = 4, dx: float = 150.0
                 las.update_header()
                 las.write(str(dst))
     return paths
+
+
+def build_tile10(out: Path, seed: int = 16) -> list[Path]:
+    """One 500 m tile of a synthetic city at 10 points/m² with its whole 59 m buffer around it
+    (item 4 of issue #16): the tile (500000, 5700000)-(500500, 5700500), EPSG:25832."""
+    from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
+
+    done = sorted(out.glob("*.laz"))
+    if done:
+        return done
+    bounds = (499920.0, 5699920.0, 500580.0, 5700580.0)
+    scene = make_scene(seed=seed, bounds=bounds, kind="urban")
+    pts = sample_points(scene, density=8.6, seed=seed)  # 8.6 pulses/m²: 10 points/m² with the extra returns
+    return write_tiles(scene, pts, out, tile=220.0)
+
+
+def build_dense(data: Path, out: Path) -> list[Path]:
+    """The six IGN tiles copied 10 × 15 times (150 m and 100 m steps) around one 1250 m tile of
+    Lambert-93, (770000, 6277500)-(771250, 6278750): its buffered box holds about 50 M points."""
+    return build_ign(data, out, nx=10, ny=15, i0=-4, j0=-1)
 
 
 def scan(folder: Path, db: Path) -> None:
@@ -154,6 +176,47 @@ def become_subreaper() -> bool:
         return False
 
 
+MEMORY_RUN = r"""
+import json, sys, time
+from pointmill.service.jobs import run
+if __name__ == "__main__":
+    spec, limit = json.loads(sys.argv[1]), sys.argv[2]
+    t0 = time.perf_counter()
+    rep = run(spec, n_workers=1, memory_limit=limit, local=False)
+    print(json.dumps({"state": rep.state.value, "points": rep.points, "seconds": time.perf_counter() - t0,
+                      "extras": rep.extras, "failures": rep.failures[:3], "timings": rep.timings}, default=str))
+"""
+
+
+def memory_runs(data: Path, work: Path, limit: str, env) -> None:
+    """Item 4 (a 500 m tile at 10 points/m² within 1 GB per worker) and issue #13.5 (a dense
+    ~50 M-point chunk within a Dask memory limit): one worker, the default job, the worker's peak."""
+    cases = [
+        ("tile10", build_tile10(work / "tile10"), "EPSG:25832", [500000.0, 5700000.0, 500500.0, 5700500.0], 500.0, 1.0),
+        ("dense", build_dense(data, work / "dense"), "EPSG:2154", [770000.0, 6277500.0, 771250.0, 6278750.0], 1250.0, 0.5),
+    ]
+    import laspy
+
+    for name, paths, crs, area, tile, cell in cases:
+        db = work / f"{name}.sqlite"
+        scan(paths[0].parent, db)
+        n = sum(laspy.open(str(p)).header.point_count for p in paths)
+        spec = {"catalog": str(db), "output": str(work / f"{name}.zarr"), "crs": crs, "area": area, "tile": tile,
+                "cell": cell, "mode": "replace"}
+        d = run_child([sys.executable, "-c", MEMORY_RUN, json.dumps(spec), limit], env)
+        if d["rc"] != 0:
+            print(d["stderr"][-3000:], file=sys.stderr)
+            continue
+        rep = json.loads(d["stdout"].strip().splitlines()[-1])
+        peak = max((rep["extras"].get("worker_peak_mb") or {"?": float("nan")}).values())
+        est = rep["extras"].get("max_points_per_chunk", {}).get("estimate")
+        print(f"memory {name}: {len(paths)} files, {n:,} points, tile {tile:g} m, cell {cell:g} m; chunk of "
+              f"~{est:,} points; sub-windows {rep['extras'].get('sub_windows')}; state {rep['state']}, "
+              f"{rep['points']:,} points in its tile; worker limit {limit}, worker peak {peak:.0f} MB; "
+              f"whole process {d['wall']:.1f} s wall, {d['cpu']:.1f} s cpu, peak {d['peak_mb']:.0f} MB; "
+              f"memory kills {rep['extras'].get('memory_kills')}")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data"))
@@ -164,6 +227,9 @@ def main(argv=None) -> int:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--extra", nargs="*", default=[], help="more arguments for `pointmill run`")
     ap.add_argument("--keep", action="store_true", help="keep --work (default: removed when it was a temp dir)")
+    ap.add_argument("--memory", metavar="LIMIT", default=None,
+                    help="instead: one worker under this Dask memory limit (e.g. 1GiB) on a 500 m tile at 10 "
+                         "points/m² and on a ~50 M-point chunk of IGN copies, and its peak memory")
     args = ap.parse_args(argv)
 
     if not become_subreaper():
@@ -177,6 +243,10 @@ def main(argv=None) -> int:
     tmp = args.work is None
     work = Path(args.work or tempfile.mkdtemp(prefix="pointmill-bench-real-"))
     work.mkdir(parents=True, exist_ok=True)
+    env = dict(os.environ)
+    if args.memory:
+        memory_runs(data, work, args.memory, env)
+        return 0
     pointmill = [str(Path(sys.executable).with_name("pointmill"))]
     if not Path(pointmill[0]).exists():
         pointmill = [sys.executable, "-m", "pointmill.service.cli"]

@@ -65,6 +65,30 @@ def make_local_cluster(n_workers: int | None = None, **kwargs):
     return LocalCluster(**opts)
 
 
+#: a job expected to read at most this many points (or of one chunk) runs in this process, on threads:
+#: it would spend longer starting and stopping worker processes than computing
+SMALL_JOB_POINTS = 1_000_000
+
+
+def is_small(prepared) -> bool:
+    """Whether ``prepared`` is small enough to run in-process (see :data:`SMALL_JOB_POINTS`)."""
+    plan = getattr(prepared, "plan", None)
+    total = getattr(prepared, "total", None)
+    if total is not None and total <= 1:
+        return True
+    try:
+        return plan is not None and float(plan.tile_points().sum()) <= SMALL_JOB_POINTS
+    except Exception:  # noqa: BLE001 - a prepared job without estimates runs on processes
+        return False
+
+
+def local_options(prepared, n_workers: int | None = None) -> dict:
+    """LocalCluster options for ``prepared``: in-process threads for a small job, else processes."""
+    if is_small(prepared):
+        return {"processes": False, "n_workers": 1, "threads_per_worker": max(1, n_workers or os.cpu_count() or 1)}
+    return {}
+
+
 def connect(cleanup: contextlib.ExitStack, scheduler: str | None = None, n_workers: int | None = None,
             **cluster_options):
     """A Dask client: of ``scheduler`` (``tcp://HOST:PORT``), or of a new LocalCluster; both are
@@ -73,11 +97,64 @@ def connect(cleanup: contextlib.ExitStack, scheduler: str | None = None, n_worke
 
     try:
         if scheduler is None:
-            cluster = cleanup.enter_context(make_local_cluster(n_workers, **cluster_options))
+            n = cluster_options.pop("n_workers", n_workers)
+            cluster = cleanup.enter_context(make_local_cluster(n, **cluster_options))
             return cleanup.enter_context(Client(cluster))
         return cleanup.enter_context(Client(scheduler, timeout="30s"))
     except OSError as exc:
         raise ClusterError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: {exc}") from exc
+
+
+MEMORY_TOPIC = "pointmill-memory-kill"
+
+
+def _memory_kills_plugin():
+    from distributed.diagnostics.plugin import SchedulerPlugin
+
+    class MemoryKills(SchedulerPlugin):
+        """On the scheduler: when a nanny restarts its worker for memory (its ``worker-restart-memory``
+        event), log which tasks that worker was running, under :data:`MEMORY_TOPIC`."""
+
+        name = "pointmill-memory-kills"
+        idempotent = True  # one per scheduler, however many jobs register it
+
+        async def start(self, scheduler):
+            self.scheduler = scheduler
+
+        def log_event(self, topic, msg):
+            if topic != "worker-restart-memory" or not isinstance(msg, dict):
+                return
+            ws = self.scheduler.workers.get(msg.get("worker"))
+            keys = sorted(str(ts.key) for ts in ws.processing) if ws is not None else []
+            limit = getattr(ws, "memory_limit", None) if ws is not None else None
+            self.scheduler.log_event(MEMORY_TOPIC, {"worker": msg.get("worker"), "pid": msg.get("pid"),
+                                                    "rss": msg.get("rss"), "limit": limit, "keys": keys})
+
+    return MemoryKills()
+
+
+def watch_memory_kills(client) -> bool:
+    """Have the scheduler record which tasks a worker killed for memory was running (False when the
+    scheduler cannot load pointmill's plugin: kills are then told from the nanny's own events)."""
+    try:
+        client.register_plugin(_memory_kills_plugin())
+        return True
+    except Exception:  # noqa: BLE001 - a remote scheduler without pointmill installed
+        return False
+
+
+def memory_kills(client) -> list[dict]:
+    """Workers the nannies killed for memory so far: {worker, pid, rss, limit, keys}."""
+    out = []
+    try:
+        for _, msg in client.get_events(MEMORY_TOPIC):
+            out.append(dict(msg))
+        if not out:  # no plugin: the nanny's events, without the tasks
+            for _, msg in client.get_events("worker-restart-memory"):
+                out.append({**dict(msg), "keys": [], "limit": None})
+    except Exception:  # noqa: BLE001 - the scheduler is gone: nothing more to tell
+        pass
+    return out
 
 
 def default_window(client) -> int:

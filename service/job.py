@@ -291,6 +291,10 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         "quarantined_files": quarantined,
         "max_points_per_chunk": {"estimate": round(points), "chunk": where},
     }
+    splits = plan.splits()
+    if len(splits) and splits.max() > 1:
+        extras["sub_windows"] = {"chunks_split": int((splits > 1).sum()), "max_split": int(splits.max()),
+                                 "chunk_points": spec.chunk_points}
     if incremental is not None:
         extras["incremental"] = incremental
     for w in warnings:

@@ -141,6 +141,8 @@ class _Driver:
         else:
             outcome = {"ok": False, "worker": None, "seconds": None, "error": f"future {future.status}",
                        "error_type": "CancelledError", "retryable": True, "path": None}
+        if not outcome["ok"]:
+            outcome = self.explain_loss(key, future, outcome)
         self.outcomes[key] = outcome
         if outcome["ok"]:
             f = result_fields(outcome["result"])
@@ -274,6 +276,30 @@ class _Driver:
             self.bad_files.setdefault(str(path), str(reason))
             self.lacking.setdefault(str(path), []).append(key)
 
+    def explain_loss(self, key: str, future, outcome: dict) -> dict:
+        """A chunk whose worker died: if a nanny killed that worker for memory, say so, naming the
+        chunk and the limit (and do not retry it: it would need as much memory again)."""
+        if outcome.get("error_type") not in ("KilledWorker", "CommClosedError", "CancelledError"):
+            return outcome
+        from .cluster import memory_kills
+
+        last = None
+        try:
+            exc = future.exception(timeout=0)
+            last = getattr(getattr(exc, "last_worker", None), "address", None)
+        except Exception:  # noqa: BLE001
+            pass
+        for k in memory_kills(self.client):
+            if future.key in k.get("keys", ()) or (last is not None and k.get("worker") == last):
+                rss, limit = k.get("rss"), k.get("limit")
+                what = (f"{rss / 2**20:.0f} MiB" if rss else "its memory") + (
+                    f" of a {limit / 2**20:.0f} MiB limit" if limit else "")
+                return {**outcome, "retryable": False, "error_type": "MemoryError",
+                        "error": f"chunk {key}: its worker {k.get('worker')} was killed for memory ({what}) while "
+                                 f"computing it; a lower chunk_points processes it in smaller sub-windows "
+                                 f"({outcome.get('error')})"}
+        return outcome
+
     def reading_report(self, report: JobReport) -> None:
         """Files unreadable at run time make a succeeded job partial, naming them and the tiles
         computed without them; the scratch store's figures and the workers' peak memory go to extras."""
@@ -291,6 +317,15 @@ class _Driver:
             report.extras["scratch"] = self.prepass.summary()
         if self.peak_rss:
             report.extras["worker_peak_mb"] = {w: round(v, 1) for w, v in sorted(self.peak_rss.items())}
+        from .cluster import memory_kills
+
+        kills = memory_kills(self.client)
+        if kills:
+            report.extras["memory_kills"] = [
+                {"worker": k.get("worker"), "rss_mb": round((k.get("rss") or 0) / 2**20),
+                 "limit_mb": round(k["limit"] / 2**20) if k.get("limit") else None,
+                 "chunks": sorted({_chunk_of(key) for key in k.get("keys", ()) if _chunk_of(key)})}
+                for k in kills]
 
     # -- reporting -------------------------------------------------------------------------
     def snapshot(self) -> Progress:
@@ -323,12 +358,16 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
             stop: threading.Event | None = None, max_in_flight: int | None = None, max_attempts: int = 3,
             policy: RetryPolicy | None = None, chunk_fn: Callable | None = None, n_workers: int | None = None,
             progress_interval: float = 0.5, clock: Callable[[], float] = time.monotonic, scratch: bool = True,
-            scratch_bytes: float | None = None) -> JobReport:
+            scratch_bytes: float | None = None, local: bool = True, memory_limit=None) -> JobReport:
     """Run one job to its end on Dask and return its report.
 
     ``prepared`` defaults to ``service.job.prepare_job(spec)`` and ``chunk_fn`` to
     ``workers.pipeline.run_chunk``. With neither ``client`` nor ``scheduler`` a LocalCluster
-    of ``n_workers`` (default: one per core) single-threaded processes is started and closed.
+    of ``n_workers`` (default: one per core) single-threaded processes is started and closed;
+    a small job (``service.cluster.SMALL_JOB_POINTS``) runs on ``n_workers`` threads of this
+    process instead, unless ``local`` is false. ``memory_limit`` (bytes or "2GiB") is the
+    LocalCluster's per-worker limit (Dask's default: the machine's memory shared out); a worker
+    killed for memory is reported naming its chunk.
     ``cancel`` ends the job as ``cancelled``; ``stop`` halts it without a final state (the
     report's state stays ``running``) so that it can be resumed from ``ledger``. With ``scratch``
     (and the default ``chunk_fn``, and an output on a file system), each file feeding several
@@ -350,7 +389,15 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
 
     with output_lock(getattr(spec, "output", None)), contextlib.ExitStack() as cleanup:
         if client is None:
-            client = connect(cleanup, scheduler, n_workers)
+            from .cluster import local_options
+
+            opts = local_options(prepared, n_workers) if scheduler is None and local else {}
+            if memory_limit is not None and scheduler is None:
+                opts["memory_limit"] = memory_limit
+            client = connect(cleanup, scheduler, n_workers, **opts)
+        from .cluster import watch_memory_kills
+
+        watch_memory_kills(client)
         window = max_in_flight or default_window(client)
         total = getattr(prepared, "total", None)
         machine = JobMachine(window=window, policy=policy, total=total)
@@ -399,3 +446,11 @@ def attach_prepass(drv: _Driver, prepared, cleanup: contextlib.ExitStack, *, ena
         log.warning("no scratch store beside %s (%s): files feeding several chunks are decoded by each", output, exc)
         return
     cleanup.callback(drv.prepass.close)
+
+
+def _chunk_of(task_key: str) -> str | None:
+    """The chunk key (``t_I_J``) inside a chunk task's Dask key ``pointmill-TOKEN-t_I_J-ATTEMPT``."""
+    import re
+
+    m = re.match(r"^pointmill-[0-9a-f]+-(t_-?\d+_-?\d+)-\d+$", str(task_key))
+    return m.group(1) if m else None

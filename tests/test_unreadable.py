@@ -82,3 +82,32 @@ def test_a_file_unreadable_at_run_time_costs_only_its_points(strip, client, tmp_
                     continue
                 assert same, (name, ti, tj)
         assert not np.array_equal(x[100:200, 0:100], y[100:200, 0:100], equal_nan=True), name
+
+
+def _hog(task, ctx):
+    """A chunk function that needs far more memory than its worker may have."""
+    import time
+
+    blocks = []
+    for _ in range(40):
+        blocks.append(np.ones(25 << 20, np.uint8))  # 25 MiB at a time, touched
+        time.sleep(0.05)
+    return {"points": 1, "status": "done"}
+
+
+@pytest.mark.cluster
+@pytest.mark.slow
+def test_a_worker_killed_for_memory_is_reported_naming_the_chunk(tmp_path):
+    from pointmill.service.runner import run_job
+
+    from .test_runner import FakePrepared, tasks_for
+
+    prepared = FakePrepared(tasks_for(1), tmp_path)
+    rep = run_job(None, prepared=prepared, chunk_fn=_hog, n_workers=1, memory_limit="600MiB", local=False,
+                  max_attempts=1)
+    assert rep.state is JobState.FAILED
+    (f,) = rep.failures
+    assert f["key"] == "t_0_0" and f["type"] == "MemoryError"
+    assert "t_0_0" in f["error"] and "killed for memory" in f["error"] and "600 MiB limit" in f["error"]
+    kills = rep.extras["memory_kills"]
+    assert kills and all(k["limit_mb"] == 600 for k in kills) and ["t_0_0"] in [k["chunks"] for k in kills]
