@@ -48,7 +48,7 @@ def _load(path):
     from pointmill.workers.lasfile import read_metric, withheld
 
     las = laspy.read(str(path))
-    x, y, z = read_metric(las)
+    x, y, z, _ = read_metric(las)
     cls = np.asarray(las.classification)
     keep = ~(np.isin(cls, (7, 18)) | withheld(las))
     return dict(x=x[keep], y=y[keep], z=z[keep], cls=cls[keep], rn=np.asarray(las.return_number)[keep],

@@ -89,8 +89,10 @@ def tile_windows(ti: int, tj: int, tile: float, buffer: float, split: int = 1):
 def split_for(points: float, tile: float, buffer: float, limit: float, quantum: float) -> int:
     """The smallest k such that each of the k × k sub-windows of a chunk reading ``points`` (spread
     evenly over the buffered tile) reads at most ``limit`` points, among the k for which the
-    sub-window side tile / k is a whole multiple of ``quantum`` (every cell a stage bins on);
-    the finest such k when none is small enough. 1 when the chunk is within the limit."""
+    sub-window side tile / k is a whole multiple of ``quantum`` (every cell a stage bins on).
+    When none is small enough (the buffer alone holds more), the smallest k whose sub-windows read
+    at most twice the buffer's floor (2·buffer)², since finer ones would save little memory for
+    much more reading. 1 when the chunk is within the limit."""
     if not limit or points <= limit:
         return 1
     t, b = float(tile), float(buffer)
@@ -101,6 +103,9 @@ def split_for(points: float, tile: float, buffer: float, limit: float, quantum: 
     ks = [k for k in range(2, n + 1) if n % k == 0]
     for k in ks:
         if density * (t / k + 2 * b) ** 2 <= limit:
+            return k
+    for k in ks:
+        if (t / k + 2 * b) ** 2 <= 2 * (2 * b) ** 2:
             return k
     return ks[-1] if ks else 1
 
@@ -371,9 +376,10 @@ class Plan:
                             int(splits[k]))
 
 
-def catalog_extent(catalog: Catalog, crs: str) -> tuple[float, float, float, float]:
-    """Bounding box, in ``crs``, of every usable file of the catalogue."""
-    records = list(catalog.files("ok"))
+def catalog_extent(catalog: Catalog, crs: str, exclude=()) -> tuple[float, float, float, float]:
+    """Bounding box, in ``crs``, of every usable file of the catalogue (but those of ids ``exclude``)."""
+    exclude = set(exclude)
+    records = [r for r in catalog.files("ok") if r.id not in exclude]
     if not records:
         raise CatalogError(f"catalogue {catalog.path} holds no usable file")
     boxes = file_boxes_in(records, crs)
@@ -385,8 +391,9 @@ def catalog_extent(catalog: Catalog, crs: str) -> tuple[float, float, float, flo
 
 def plan_chunks(catalog: Catalog, layout: MosaicLayout, crs: str, buffer: float,
                 only_tiles: set[tuple[int, int]] | None = None,
-                empty_tiles: set[tuple[int, int]] | None = None) -> Plan:
-    """Plan the chunks of ``layout``: candidate files from the R*Tree, exact boxes in ``crs``.
+                empty_tiles: set[tuple[int, int]] | None = None, exclude=()) -> Plan:
+    """Plan the chunks of ``layout``: candidate files from the R*Tree (but those of ids ``exclude``),
+    exact boxes in ``crs``.
 
     ``only_tiles`` and ``empty_tiles``: see :class:`Plan`."""
     from pyproj import Transformer
@@ -395,7 +402,7 @@ def plan_chunks(catalog: Catalog, layout: MosaicLayout, crs: str, buffer: float,
     b = buffer
     tr = Transformer.from_crs(crs, "EPSG:4326", always_xy=True)
     lon0, lat0, lon1, lat1 = tr.transform_bounds(x0 - b, y0 - b, x1 + b, y1 + b, densify_pts=21)
-    ids = catalog.query_lonlat((lon0, lat0, lon1, lat1))
+    ids = set(catalog.query_lonlat((lon0, lat0, lon1, lat1))) - set(exclude)
     records = [catalog.get(i) for i in sorted(ids)]
     boxes = file_boxes_in(records, crs) if records else np.zeros((0, 4))
     return Plan(records, boxes, layout, buffer, only_tiles, empty_tiles)

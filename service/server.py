@@ -66,9 +66,17 @@ def _check_catalog(cat, spec: JobSpec, limits) -> None:
     if area is None:
         if not any(True for _ in cat.files("ok")):
             raise SpecError([("catalog", f"catalogue {spec.catalog} holds no usable file")])
+        if spec.mode != "incremental":  # files far apart, a mostly empty area: a 422 listing the groups
+            from pointmill.catalog.grid import TileGrid
+
+            from .preflight import check_data_extent
+
+            check_data_extent(cat, spec, TileGrid(spec.tile, spec.cell))
         if limits is not None:
+            from pointmill.catalog.crs import misplaced_files
+
             try:
-                bbox = catalog_extent(cat, spec.crs)
+                bbox = catalog_extent(cat, spec.crs, misplaced_files(cat, spec.crs))
             except CatalogError as exc:
                 raise SpecError([("catalog", str(exc))]) from None
             errors = limits.check_extent(bbox, spec.tile, spec.cell, field="catalog")
@@ -109,7 +117,7 @@ class Service:
 
         self.settings = settings
         self.store = store if store is not None else open_store(settings.store)
-        self.auth = Authenticator(settings.all_tokens())
+        self.auth = Authenticator(settings.tokens, settings.tokens_file)  # the file is read again when it changes
         self.roots = settings.roots()
         self.limits = settings.limits
         self._client = client
@@ -196,6 +204,15 @@ class Service:
     # -- Dask ----------------------------------------------------------------------------------
     def dask_client(self):
         with self._client_lock:
+            if self._client is not None and self._own_cluster is None and self._client.status != "running":
+                # the scheduler went away (a job failed on it): the next job connects again
+                log.warning("the Dask client of %s is %s; connecting again", self.settings.scheduler,
+                            self._client.status)
+                try:
+                    self._client.close(timeout=5)
+                except Exception:  # noqa: BLE001 - it is gone either way
+                    pass
+                self._client = None
             if self._client is None:
                 from distributed import Client
 

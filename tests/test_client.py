@@ -220,10 +220,21 @@ def test_served_job_stores_its_report_in_the_mosaic(tmp_path, dask_client):
                       input_roots=[str(tmp_path)], output_roots=[str(tmp_path)])
     svc = Service(s, client=dask_client, checker=lambda spec: None)  # the real prepare_job and run_chunk
     job = svc.submit({"catalog": str(tmp_path / "cat.sqlite"), "output": str(tmp_path / "served.zarr"),
-                      "crs": "EPSG:25832", "area": area, "tile": 20.0, "cell": 1.0, "buffer": 10.0})
+                      "crs": "EPSG:25832", "area": area, "tile": 20.0, "cell": 1.0, "buffer": 10.0, "allow_seams": True})
     claimed = svc.store.claim(job.id)
     assert svc.run_one(claimed) is JobState.SUCCEEDED
     stored = svc.store.get_job(job.id).report
     attr = zarr.open_group(str(tmp_path / "served.zarr"), mode="r").attrs["pointmill:report"]
     assert attr["job_id"] == job.id and attr["state"] == "succeeded" and attr["done"] == 4
     assert attr["points"] == stored["points"] > 0 and attr["extras"]["layout"] == stored["extras"]["layout"]
+
+
+def test_job_status_knows_succeeded_with_warnings():
+    from pointmill.service.client import TERMINAL, JobStatus
+
+    w = JobStatus("j", "succeeded_with_warnings", {"error": "every tile was written, but 1 input file(s) lost points"})
+    assert w.done and w.succeeded and w.warnings and "lost points" in w.error
+    assert JobStatus("j", "succeeded").succeeded and not JobStatus("j", "succeeded").warnings
+    assert not JobStatus("j", "partial").succeeded and JobStatus("j", "partial").done
+    assert not JobStatus("j", "running").done
+    assert set(TERMINAL) == {s.value for s in JobState if s.terminal}

@@ -92,6 +92,9 @@ def test_split_choice():
     assert split_for(2e6, 500.0, 59.0, 3e6, 10.0) == 1
     assert split_for(50e6, 1000.0, 59.0, 5e6, 10.0) == 5
     assert split_for(10e6, 500.0, 59.0, 3e6, 500.0) == 1  # no finer side divides the tile
+    # the buffer alone holds more than the limit (300 k points, 100 m tile, 151 m buffer: 169 k in a
+    # window of side 0): the coarsest split within twice that floor, not the finest (100 windows)
+    assert split_for(300e3, 100.0, 151.0, 80e3, 10.0) == 2
     wins = tile_windows(3, 4, 100.0, 10.0, 2)
     assert [w[0] for w in wins] == ["t_3_4_s0_0", "t_3_4_s1_0", "t_3_4_s0_1", "t_3_4_s1_1"]
     assert wins[3][2] == (350.0, 450.0, 400.0, 500.0) and wins[3][1] == (340.0, 440.0, 410.0, 510.0)
@@ -109,9 +112,9 @@ def test_split_quantum_is_the_least_common_multiple_of_the_cells(city):
 def test_a_tile_in_sub_windows_equals_the_tile_whole(city):
     root, db = city
     whole = _spec(root, db, "whole.zarr")
-    split = _spec(root, db, "split.zarr", chunk_points=80_000)
+    split = _spec(root, db, "split.zarr", chunk_points=200_000)
     p = prepare_job(split, create_output=False)
-    # every chunk (86 k to 155 k points) is split, the middle one finer
+    # every chunk (about 210 k to 310 k points in its buffered box) is split, the middle one finer
     splits = {t.key: t.split for t in p.tasks()}
     assert min(splits.values()) >= 2 and len(set(splits.values())) >= 2, splits
     from pointmill.service.job import run_serial

@@ -43,7 +43,8 @@ def free_port() -> int:
 
 def job_spec(catalog, output, **kw) -> dict:
     d = {"catalog": str(catalog), "output": str(output), "crs": "EPSG:25832", "area": AREA, "tile": 20.0,
-         "cell": 1.0, "buffer": 10.0}
+         "cell": 1.0, "buffer": 10.0,
+         "allow_seams": True}
     d.update(kw)
     return d
 
@@ -288,20 +289,22 @@ def test_partial_failure_names_the_file(scene, server):
 
     job = server.client.submit(spec)
     st = job.wait(poll=0.2, timeout=240)
-    assert st.state == "partial", st.data
+    # one bad file never costs good tiles (issue #13.2): quarantined when first read, left out of
+    # every chunk that needed it, named in lost_files with those tiles; nothing failed
+    assert st.state == "succeeded_with_warnings", st.data
     rep = job.report()
-    assert {f["key"] for f in rep["failures"]} == hit
-    for f in rep["failures"]:
-        assert f["file"] == str(bad) and "UnreadableFileError" in f["error"] and bad.name in f["error"]
-        assert f["attempts"] == 1  # a corrupt file is not retried
-    assert rep["done"] == 36 - len(hit)
+    assert rep["failures"] == [] and rep["done"] + rep["empty"] == 36
+    (lost,) = rep["lost_files"]
+    assert lost["path"] == str(bad) and lost["stage"] == "read" and bad.name in lost["reason"]
+    assert set(lost["tiles"]) == hit
     got = mosaic(work / "partial.zarr")
     layout = _layout_tiles(work / "partial.zarr")
-    for key in {c["key"] for c in job.chunks("done")}:
+    for key in {c["key"] for c in job.chunks("done")} - hit:  # the tiles that never needed it: exact
         for k in LAYERS:
             np.testing.assert_array_equal(tile_of(layout, key, got[k]), tile_of(layout, key, ref[k]))
-    for key in hit:  # the failed tiles stay NaN
-        assert np.isnan(tile_of(layout, key, got["dtm"])).all()
+    # the tiles that needed it lack its points
+    assert any(not np.array_equal(tile_of(layout, key, got["dsm"]), tile_of(layout, key, ref["dsm"]),
+                                  equal_nan=True) for key in hit)
 
 
 def _ledger(store: Path, job_id: str) -> dict[str, tuple[str, int]]:
@@ -419,12 +422,13 @@ def test_cli_submit_wait_jobs_status_cancel(scene, server, monkeypatch, capsys):
     assert main(["submit", str(jobfile), "--wait"]) == 0
     out = capsys.readouterr()
     jid = out.out.splitlines()[0]
-    assert out.out.splitlines()[-1] == f"{jid}: succeeded"
+    assert out.out.splitlines()[-2:] == [f"{jid}: succeeded; 36/36 chunks", f"mosaic: {root / 'cli.zarr'}"]
     assert f"{jid} [##############################] 36/36" in out.err  # the progress bar
     got = mosaic(root / "cli.zarr")
     np.testing.assert_array_equal(got["dtm"], ref["dtm"])
     assert main(["jobs", "--state", "succeeded"]) == 0
-    assert jid in capsys.readouterr().out
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].split() == ["ID", "STATE", "CHUNKS", "CREATED", "OUTPUT"] and jid in lines[1]
     assert main(["status", jid]) == 0
     out = capsys.readouterr().out
     assert "succeeded" in out and "chunks: done 36" in out

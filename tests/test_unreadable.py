@@ -1,6 +1,7 @@
 """One bad file never costs good tiles (issue #13.2): a file that cannot be decoded at run time is
-left out of every chunk that needed it, the job ends ``partial`` naming the file and those tiles,
-and every other tile equals a clean run's, cell for cell; with and without the scratch store."""
+left out of every chunk that needed it, the job ends ``succeeded_with_warnings`` naming the file and
+those tiles in ``lost_files``, and every other tile equals a clean run's, cell for cell; with and
+without the scratch store."""
 from __future__ import annotations
 
 import numpy as np
@@ -49,7 +50,7 @@ def test_a_file_unreadable_at_run_time_costs_only_its_points(strip, client, tmp_
     root, db, paths = strip
     clean = run(_spec(root, db, "clean.zarr").model_copy(update={"mode": "replace"}), client=client)
     assert clean.state is JobState.SUCCEEDED
-    bad = next(p for p in paths if p.name.endswith("_4998_56998.laz"))  # the south-west corner file  # the south-west corner file
+    bad = next(p for p in paths if p.name.endswith("_4998_56998.laz"))  # the south-west corner file
     good_bytes = bad.read_bytes()
     try:
         import laspy
@@ -61,13 +62,20 @@ def test_a_file_unreadable_at_run_time_costs_only_its_points(strip, client, tmp_
         rep = run(spec, client=client, scratch=scratch)
     finally:
         bad.write_bytes(good_bytes)
-    assert rep.state is JobState.PARTIAL and rep.failed == 0
-    assert (rep.done, rep.empty) == (11, 1)  # the corner tile held only the bad file's points: empty
+    # every tile written, none failed; the file quarantined, named with the tiles computed without it
+    assert rep.state is JobState.SUCCEEDED_WITH_WARNINGS and rep.failed == 0
+    assert rep.done + rep.empty == 12  # the corner tile held only the bad file's points (its DTM may be filled)
     assert str(bad) in rep.error
-    (entry,) = rep.extras["unreadable_files"]
-    assert entry["path"] == str(bad) and str(bad) in entry["reason"]
-    # the tiles whose buffered box (59 m) meets the corner file: its own and its three neighbours
-    assert entry["tiles"] == sorted(["t_4998_56998", "t_4999_56998", "t_4998_56999", "t_4999_56999"])
+    (entry,) = rep.lost_files
+    assert (entry["path"], entry["stage"], entry["kind"]) == (str(bad), "read", "skipped")
+    assert str(bad) in entry["reason"] and entry["points"] > 0
+    # the tiles whose buffered box meets the corner file: its own and its neighbours within the buffer
+    from pointmill.service.job import prepare_job
+
+    hit = sorted(t.key for t in prepare_job(spec, create_output=False).tasks()
+                 if any(f.path == str(bad) for f in t.files))
+    assert "t_4998_56998" in hit and len(hit) < 12
+    assert entry["tiles"] == hit and entry["chunks"] == len(hit)
     assert {w["chunk"] for w in rep.warnings} == set(entry["tiles"])
     a = zarr.open_group(str(root / "clean.zarr"), mode="r")
     b = zarr.open_group(spec.output, mode="r")

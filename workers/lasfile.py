@@ -27,7 +27,8 @@ def unit_factors(crs) -> tuple[float, float]:
 
 
 def read_metric(las):
-    """Local metric coordinates of a laspy file: (x, y, z) in metres from a floor-aligned origin."""
+    """Local metric coordinates of a laspy file: (x, y, z) in metres from a floor-aligned
+    origin, and that origin (metres)."""
     try:
         crs = las.header.parse_crs()
     except Exception:  # unparsable CRS VLRs: treat the coordinates as metres
@@ -36,7 +37,7 @@ def read_metric(las):
     x = np.asarray(las.x, np.float64)
     y = np.asarray(las.y, np.float64)
     ox, oy = local_origin(x, y)
-    return (x - ox) * fh, (y - oy) * fh, np.asarray(las.z, np.float64) * fv
+    return (x - ox) * fh, (y - oy) * fh, np.asarray(las.z, np.float64) * fv, (ox * fh, oy * fh)
 
 
 def withheld(las) -> np.ndarray:
@@ -48,11 +49,12 @@ def withheld(las) -> np.ndarray:
 
 def _filter_file(las, method: str, params, noise_params):
     """(ground, noise, excluded, seconds) for every point of an open laspy file."""
-    x, y, z = read_metric(las)
+    x, y, z, origin = read_metric(las)
     cls = np.asarray(las.classification)
     excluded = np.isin(cls, NOISE_CLASSES) | withheld(las)
     ground, noise, secs = filter_points(x, y, z, cls, np.asarray(las.return_number),
-                                        np.asarray(las.number_of_returns), excluded, method, params, noise_params)
+                                        np.asarray(las.number_of_returns), excluded, method, params, noise_params,
+                                        origin=origin)
     return ground, noise, excluded, secs
 
 

@@ -22,6 +22,7 @@ from pointmill.catalog.plan import ChunkTask
 from pointmill.errors import UnreadableFileError
 
 from . import raster
+from .events import stage
 from .chunk import CLASS_GROUND, CLASS_NOISE, PointChunk
 from .reader import read_chunk
 from .writer import DTM_FILLED, MosaicWriter
@@ -45,6 +46,8 @@ class JobContext:
     dtm_max_edge: float | None = None
     dtm_fill: str = "nearest"
     dtm_thin: float = 0.0
+    dtm_max_gap: float = 50.0
+    dtm_max_fill: float = 10.0
     morphology_params: Any = None
     grid_dir: str | None = None
     # ((source CRS WKT, catalog.transform.TransformPlan), ...): the operation chosen for each source CRS
@@ -57,6 +60,12 @@ class JobContext:
     @property
     def window(self) -> raster.RasterWindow:
         return raster.RasterWindow(self.window_tile or self.layout.grid.tile, self.layout.grid.cell, self.buffer)
+
+    def dtm_margin(self) -> float:
+        """Metres beyond the tile where the DTM is needed (the morphology stage's reach)."""
+        if "morphology" in self.products:
+            return self.morphology_params.neighbourhood(self.layout.grid.cell) + 3 * self.layout.grid.cell
+        return 0.0
 
 
 @dataclass
@@ -71,7 +80,7 @@ class ChunkResult:
     points_read: int = 0
     worker: str = ""
     transforms: dict[str, str] = field(default_factory=dict)
-    unreadable: list[tuple[str, str]] = field(default_factory=list)  # files left out: (path, reason)
+    lost: list[dict] = field(default_factory=list)  # files whose decoded points were partly left out (reader)
 
 
 @dataclass
@@ -83,27 +92,41 @@ class ChunkProducts:
     timings: dict[str, float]
 
 
+def _near_tile(chunk: PointChunk, reach: float) -> np.ndarray:
+    """Mask of the points within ``reach`` m of the tile (in x and in y)."""
+    x0, y0, x1, y1 = chunk.local_tile_bounds
+    return (chunk.x >= x0 - reach) & (chunk.x <= x1 + reach) & (chunk.y >= y0 - reach) & (chunk.y <= y1 + reach)
+
+
 def classify_points(chunk: PointChunk, ctx: JobContext):
-    """The noise and ground stages: (classes, valid (not noise), ground, timings) of every point."""
+    """The noise and ground stages: (classes, valid (not noise), ground, timings) of every point.
+
+    The noise stage sees all the points, the ground filter those within ``buffer − noise reach``
+    of the tile (further out the noise verdicts are not final)."""
     from pointmill.workers.ground import classify_ground
     from pointmill.workers.noise import classify_noise
 
     t = {}
     tic = time.perf_counter()
     cls = chunk.classification.copy()
-    if len(chunk) and getattr(ctx.noise_params, "enabled", True):
-        noise = classify_noise(chunk.x, chunk.y, chunk.z, ctx.noise_params)
+    noise_params = ctx.noise_params
+    if len(chunk) and getattr(noise_params, "enabled", True):
+        stage("noise")
+        noise = classify_noise(chunk.x, chunk.y, chunk.z, noise_params, origin=chunk.origin)
         cls[noise] = CLASS_NOISE
     t["noise"] = time.perf_counter() - tic
 
+    stage("ground")
     tic = time.perf_counter()
     valid = cls != CLASS_NOISE
     ground = np.zeros(len(chunk), bool)
-    if valid.sum() >= 3:
-        g = classify_ground(chunk.x[valid], chunk.y[valid], chunk.z[valid], ctx.ground_method, ctx.ground_params,
-                            classification=chunk.classification[valid], return_number=chunk.return_number[valid],
-                            number_of_returns=chunk.number_of_returns[valid])
-        ground[np.nonzero(valid)[0][g]] = True
+    n_reach = noise_params.neighbourhood() if getattr(noise_params, "enabled", True) else 0.0
+    usable = valid & _near_tile(chunk, ctx.buffer - n_reach) if ctx.buffer - n_reach > 0 else valid
+    if usable.any():  # a rule on the chunk's point count would not be local
+        g = classify_ground(chunk.x[usable], chunk.y[usable], chunk.z[usable], ctx.ground_method, ctx.ground_params,
+                            classification=chunk.classification[usable], return_number=chunk.return_number[usable],
+                            number_of_returns=chunk.number_of_returns[usable], origin=chunk.origin)
+        ground[np.nonzero(usable)[0][g]] = True
     cls[ground] = CLASS_GROUND
     cls[valid & ~ground & (cls == CLASS_GROUND)] = 1  # a file's ground the filter rejected
     t["ground"] = time.perf_counter() - tic
@@ -111,34 +134,42 @@ def classify_points(chunk: PointChunk, ctx: JobContext):
 
 
 def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
-    """Every stage between reading and writing, on an in-memory chunk (pure: no I/O)."""
-    win = ctx.window
+    """Every stage between reading and writing, on an in-memory chunk (pure: no I/O).
+
+    Each stage sees the points that can matter to the next (:func:`classify_points`), the DTM
+    the ground points within its own reach of the cells it computes.
+    """
+    win = replace(ctx.window, origin=tuple(chunk.origin))
     cls, valid, ground, t = classify_points(chunk, ctx)
 
     layers: dict[str, np.ndarray] = {}
     tic = time.perf_counter()
     want_dsm = bool({"dsm", "chm", "morphology"} & set(ctx.products))
     want_dtm = bool({"dtm", "chm", "morphology"} & set(ctx.products))
+    top = None
+    if want_dsm or want_dtm:
+        top = raster.highest(win, chunk.x[valid], chunk.y[valid], chunk.z[valid])
     if want_dsm:
-        layers["dsm"] = raster.dsm(win, chunk.x[valid], chunk.y[valid], chunk.z[valid], ctx.dsm_fill_holes)
+        stage("dsm")
+        layers["dsm"] = raster.fill_small_holes(top, ctx.dsm_fill_holes)
     t["dsm"] = time.perf_counter() - tic
     tic = time.perf_counter()
     if want_dtm:
-        # only the tile (plus a few cells for the nearest fill) is interpolated, unless the
-        # morphology stage needs heights above ground across the buffer
-        margin = 3 * win.cell
-        if "morphology" in ctx.products:
-            margin = ctx.morphology_params.neighbourhood(win.cell) + 3 * win.cell
-        d = raster.dtm(win, chunk.x[ground], chunk.y[ground], chunk.z[ground], max_edge=ctx.dtm_max_edge,
-                       fill=ctx.dtm_fill, margin=margin, thin=ctx.dtm_thin)
+        stage("dtm")
+        # only the tile is interpolated, unless the morphology stage needs heights above
+        # ground across the buffer; cells with returns are filled as far as max_gap
+        d = raster.dtm(win, chunk.x[ground], chunk.y[ground], chunk.z[ground], max_gap=ctx.dtm_max_gap,
+                       max_edge=ctx.dtm_max_edge, max_fill=ctx.dtm_max_fill, fill=ctx.dtm_fill,
+                       margin=ctx.dtm_margin(), thin=ctx.dtm_thin, data=np.isfinite(top))
         layers["dtm"] = d.z
-        layers[DTM_FILLED] = d.filled
+        layers[DTM_FILLED] = d.flag
     t["dtm"] = time.perf_counter() - tic
     if want_dsm and want_dtm:
         layers["chm"] = raster.chm(layers["dsm"], layers["dtm"])
     out = PointChunk(chunk.x, chunk.y, chunk.z, cls, chunk.return_number, chunk.number_of_returns,
                      chunk.origin, chunk.bounds, chunk.tile_bounds, chunk.crs_wkt, chunk.extra)
     if "morphology" in ctx.products:
+        stage("morphology")
         tic = time.perf_counter()
         from .morphology_stage import morphology_layers
 
@@ -200,14 +231,16 @@ def run_chunk(task: ChunkTask, ctx: JobContext, bins: dict | None = None, skip: 
     t0 = time.perf_counter()
     timings: dict[str, float] = {}
     skipped: dict[str, str] = {}
-    stats = {"points_read": 0, "transforms": {}}
+    stats = {"points_read": 0, "transforms": {}, "lost": []}
     windows = task.windows()
     local = None
     try:
+        stage("read")
         if len(windows) == 1:
             chunk, st = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms, bins=bins, skip=skip)
             timings["read"] = time.perf_counter() - t0
             _merge_stats(stats, skipped, st)
+            stage("read", points=int(stats["points_read"]), done=True)
             n_tile = int(chunk.in_tile().sum()) if len(chunk) else 0
             if len(chunk):
                 prod = process_points(chunk, ctx)
@@ -219,6 +252,7 @@ def run_chunk(task: ChunkTask, ctx: JobContext, bins: dict | None = None, skip: 
         else:
             bins, local = _bin_locally(task, ctx, dict(bins or {}), skip or {}, timings)
             layers, n_tile = _split_layers(task, ctx, windows, bins, skip, timings, stats, skipped)
+        stage("write")
         tic = time.perf_counter()
         tiles = crop_tile(ctx, layers)
         _writer(ctx).write_tile(task.ti, task.tj, tiles)
@@ -230,17 +264,37 @@ def run_chunk(task: ChunkTask, ctx: JobContext, bins: dict | None = None, skip: 
             shutil.rmtree(local, ignore_errors=True)
     _drop_blocks(bins, windows, local)
     warnings = [f"{path} could not be read and was left out of this tile: {reason}" for path, reason in skipped.items()]
+    # empty: the tile holds no cell with data (a tile without points of its own may still hold
+    # terrain filled from the buffer's ground points)
+    has_data = n_tile > 0 or any(np.isfinite(tiles[k]).any() for k in ("dsm", "dtm", "chm") if k in tiles)
     return ChunkResult(
         key=task.key, points=n_tile, seconds=time.perf_counter() - t0,
-        status="done" if n_tile else "empty", timings=timings, points_read=stats["points_read"],
+        status="done" if has_data else "empty", timings=timings, points_read=stats["points_read"],
+        warnings=warnings + _product_warnings(ctx, tiles, n_tile),
         worker=f"{socket.gethostname()}:{os.getpid()}", transforms=stats["transforms"],
-        warnings=warnings, skipped_files=list(skipped.items()), unreadable=list(skipped.items()),
+        skipped_files=list(skipped.items()), lost=_unique_lost(stats["lost"]),
     )
+
+
+def _product_warnings(ctx: JobContext, tiles: dict, n_tile: int) -> list[str]:
+    """What a chunk with points in its tile could not make (the report's ``warnings``)."""
+    if not n_tile or "dtm" not in tiles or not np.isnan(tiles["dtm"]).all():
+        return []
+    return [f"no ground point in the chunk (ground method {ctx.ground_method!r}): its DTM and CHM are empty"]
+
+
+def _unique_lost(entries: list[dict]) -> list[dict]:
+    """One entry per (file, kind): a file read by several sub-windows reports its counts once."""
+    out: dict = {}
+    for e in entries:
+        out.setdefault((e.get("path"), e.get("kind")), e)
+    return list(out.values())
 
 
 def _merge_stats(stats: dict, skipped: dict, st: dict) -> None:
     stats["points_read"] += st["points_read"] + st.get("from_scratch", 0)
     stats["transforms"].update(st["transforms"])
+    stats["lost"].extend(st.get("lost", []))
     for path, reason in st["skipped"]:
         skipped.setdefault(path, reason)
 
@@ -252,13 +306,13 @@ def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings
     The tile's buffered box is partitioned among the sub-windows (each owns its part of the tile,
     and the border ones the adjacent part of the buffer); each reads its part plus the full
     buffer around it, so the noise and ground classes of the points it owns are those of a
-    whole-tile run. Its owned points then go into the tile's DSM (highest per cell: exact in any
-    order) and its owned ground points, thinned (per square of the global grid, so exactly as a
-    whole run thins them), into the TIN of the whole tile, built once at the end. Memory: one
-    sub-window's points, the tile's rasters and the thinned ground.
+    whole-tile run (every stage is seam-free). Its owned points then go into the tile's highest
+    returns (exact in any order) and its owned ground points, thinned (per square of the global
+    grid, so exactly as a whole run thins them), into the TIN of the whole tile, built once at the
+    end. Memory: one sub-window's points, the tile's rasters and the thinned ground.
     """
-    win = ctx.window  # the whole tile's window
     ox, oy = task.tile_bounds[0], task.tile_bounds[1]
+    win = replace(ctx.window, origin=(ox, oy))  # the whole tile's window
     want_dsm = bool({"dsm", "chm"} & set(ctx.products))
     want_dtm = bool({"dtm", "chm"} & set(ctx.products))
     k = task.split
@@ -272,6 +326,7 @@ def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings
                                window=(key, bounds, tile_bounds), skip=skip)
         _add(timings, "read", time.perf_counter() - tic)
         _merge_stats(stats, skipped, st)
+        stage("read", points=int(stats["points_read"]))
         if not len(chunk):
             continue
         seen = True
@@ -280,6 +335,7 @@ def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings
         cls, valid, ground, t = classify_points(chunk, wctx)
         for name, v in t.items():
             _add(timings, name, v)
+        stage("dsm")
         tic = time.perf_counter()
         dx, dy = tile_bounds[0] - ox, tile_bounds[1] - oy  # exact: both are whole multiples of the cells
         x, y = chunk.x + dx, chunk.y + dy  # local to the tile's corner, as a whole-tile read gives them
@@ -292,13 +348,13 @@ def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings
             own &= y >= dy
         if c < k - 1:
             own &= y < tile_bounds[3] - oy
-        if want_dsm:
+        if want_dsm or want_dtm:
             v = own & valid
             high = np.fmax(high, raster.highest(win, x[v], y[v], chunk.z[v]))
         if want_dtm:
             g = own & ground
             if ctx.dtm_thin > 0 and g.any():
-                tx, ty, tz = raster.thin_nearest_centre(x[g], y[g], chunk.z[g], ctx.dtm_thin * win.cell)
+                tx, ty, tz = raster.thin_nearest_centre(x[g], y[g], chunk.z[g], ctx.dtm_thin * win.cell, win.origin)
             else:
                 tx, ty, tz = x[g], y[g], chunk.z[g]
             gx.append(tx)
@@ -306,6 +362,7 @@ def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings
             gz.append(tz)
         _add(timings, "dsm", time.perf_counter() - tic)
         del chunk, x, y, cls, valid, ground
+    stage("read", points=int(stats["points_read"]), done=True)
     if not seen:  # no point anywhere in the buffered box: as a whole-tile run, empty layers
         return _empty_layers(ctx), 0
     layers: dict[str, np.ndarray] = {}
@@ -315,11 +372,12 @@ def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings
     _add(timings, "dsm", time.perf_counter() - tic)
     tic = time.perf_counter()
     if want_dtm:
+        stage("dtm")
         cat = [np.concatenate(v) if v else np.empty(0) for v in (gx, gy, gz)]
-        d = raster.dtm(win, *cat, max_edge=ctx.dtm_max_edge, fill=ctx.dtm_fill, margin=3 * win.cell,
-                       thin=ctx.dtm_thin)
+        d = raster.dtm(win, *cat, max_gap=ctx.dtm_max_gap, max_edge=ctx.dtm_max_edge, max_fill=ctx.dtm_max_fill,
+                       fill=ctx.dtm_fill, margin=ctx.dtm_margin(), thin=ctx.dtm_thin, data=np.isfinite(high))
         layers["dtm"] = d.z
-        layers[DTM_FILLED] = d.filled
+        layers[DTM_FILLED] = d.flag
     _add(timings, "dtm", time.perf_counter() - tic)
     if want_dsm and want_dtm:
         layers["chm"] = raster.chm(layers["dsm"], layers["dtm"])

@@ -20,7 +20,7 @@ from pointmill.errors import CRSError, UnreadableFileError
 from .chunk import PointChunk
 from .las import LasSource
 from .scratch import read_block
-from .source import FIELDS, FilePoints, PointSource, in_box
+from .source import FIELDS, LOST_KINDS, FilePoints, PointSource, in_box
 
 log = logging.getLogger(__name__)
 
@@ -118,7 +118,7 @@ def read_file_points(ref: FileRef, box, mosaic_crs: str, plan=None, *, cache: Fi
     if plan is None and not _same_crs(ref.crs_wkt, mosaic_crs):
         raise CRSError(f"{ref.path}: no transformation was planned from its CRS to the mosaic CRS "
                        f"(the job's context lists one per source CRS)")
-    if plan is not None and plan.noop:  # planned as nothing to do (e.g. a compound CRS onto its horizontal part)
+    if plan is not None and plan.noop:  # e.g. a compound CRS into its own horizontal part
         plan = None
     try:
         nb = box if plan is None else plan.source_bounds(box)
@@ -145,8 +145,18 @@ def read_file_points(ref: FileRef, box, mosaic_crs: str, plan=None, *, cache: Fi
             pts.x, pts.y, pts.z = apply_transform(plan, pts.x, pts.y, pts.z)
         except CRSError as exc:
             raise CRSError(f"{ref.path}: {exc}") from None
-        pts = pts.select(in_box(pts.x, pts.y, box))
+        placed = np.isfinite(pts.x) & np.isfinite(pts.y) & np.isfinite(pts.z)
+        n_bad = int(len(placed) - placed.sum())
+        pts = pts.select(in_box(pts.x, pts.y, box) & placed)
+        if n_bad:  # PROJ gives inf outside an operation's domain: counted, not silently dropped
+            pts.lost["not_transformable"] = pts.lost.get("not_transformable", 0) + n_bad
     return pts, n_read
+
+
+def lost_entries(path: str, lost: dict) -> list[dict]:
+    """Report entries (path, kind, points, reason) of one file's lost points."""
+    return [{"path": str(path), "kind": k, "points": int(n), "reason": f"{int(n):,} {LOST_KINDS.get(k, k)}"}
+            for k, n in sorted(lost.items()) if n]
 
 
 def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: FileCache | None = CACHE,
@@ -157,11 +167,12 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
     the job was prepared. ``window`` (key, buffered box, box; one of ``task.windows()``) reads
     one sub-window instead of the whole tile. ``bins`` maps file ids to what the scratch store's
     bin task returned for them (:mod:`workers.scratch`): those files are read from their blocks,
-    not decoded again. A file that cannot be decoded (or whose bin task failed), and every file
-    of ``skip`` ({path: reason}), is left out and listed in the statistics' ``skipped`` as
-    (path, reason), so that one bad file never costs the chunk; a file whose points cannot be
-    transformed raises :class:`CRSError` naming it. Returns the chunk and read statistics
-    (points read, per-file operation applied, skipped files).
+    not decoded again. A file that cannot be decoded (:class:`UnreadableFileError`, or its bin
+    task failed), and every file of ``skip`` ({path: reason}), is left out and listed in the
+    statistics' ``skipped`` as (path, reason), so that one bad file never costs the chunk; a file
+    whose points cannot be transformed raises :class:`CRSError` naming it. Returns the chunk and
+    read statistics (points read, per-file operation applied, skipped files, ``lost``: one entry
+    per file whose decoded points were partly left out, :data:`~workers.source.LOST_KINDS`).
     """
     if window is None:
         bounds, tile_bounds, wkey = task.bounds, task.tile_bounds, task.key
@@ -170,7 +181,7 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
     ox, oy = tile_bounds[0], tile_bounds[1]
     plans = dict(transforms or {})
     parts = []
-    stats = {"points_read": 0, "transforms": {}, "skipped": [], "from_scratch": 0}
+    stats = {"points_read": 0, "transforms": {}, "skipped": [], "from_scratch": 0, "lost": []}
     skip = skip or {}
     for ref in task.files:
         if ref.path in skip:
@@ -190,6 +201,7 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
                 stats["skipped"].append((ref.path, str(exc)))
                 continue
             stats["from_scratch"] += len(pts)
+            pts.lost = dict(binned.get("lost") or {})
         else:
             try:
                 pts, n_read = read_file_points(ref, bounds, mosaic_crs, plan, cache=cache, sources=sources)
@@ -199,6 +211,8 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
             stats["points_read"] += n_read
         if plan is not None and not plan.noop:
             stats["transforms"][ref.path] = plan.pipeline
+        if pts is not None and pts.lost:
+            stats["lost"].extend(lost_entries(ref.path, pts.lost))
         if pts is not None and len(pts):
             parts.append(pts)
     if not parts:

@@ -82,7 +82,7 @@ def bin_file(task: BinTask, mosaic_crs: str, transforms=(), sources=None) -> dic
 
     Returns ``{"ok": True, "dir": folder of the blocks, "windows": the window keys binned, "counts":
     {window key: points (none: no point)}, "points_read":
-    points decoded, "seconds"}``; raises :class:`~pointmill.errors.UnreadableFileError` (or
+    points decoded, "lost": the file's lost points by kind (:data:`~workers.source.LOST_KINDS`), "seconds"}``; raises :class:`~pointmill.errors.UnreadableFileError` (or
     :class:`~pointmill.errors.CRSError`) naming the file, leaving no blocks behind.
     """
     from pointmill.catalog.transform import apply_transform
@@ -105,11 +105,14 @@ def bin_file(task: BinTask, mosaic_crs: str, transforms=(), sources=None) -> dic
     os.makedirs(folder, exist_ok=True)
     counts = np.zeros(len(keys), np.int64)
     n_read = 0
+    lost: dict = {}
     files = [None] * len(keys)
     try:
         source = source_for(ref, sources)
         for part, n in source.parts(ref.path, None):
             n_read += n
+            for k, c in (part.lost or {}).items():
+                lost[k] = lost.get(k, 0) + int(c)
             if not len(part):
                 continue
             nx, ny = part.x, part.y
@@ -147,7 +150,7 @@ def bin_file(task: BinTask, mosaic_crs: str, transforms=(), sources=None) -> dic
         if f is not None:
             f.close()
     return {"ok": True, "dir": folder, "windows": keys, "counts": {k: int(c) for k, c in zip(keys, counts) if c},
-            "points_read": int(n_read), "seconds": time.perf_counter() - t0}
+            "points_read": int(n_read), "lost": lost, "seconds": time.perf_counter() - t0}
 
 
 def _block_name(key: str) -> str:

@@ -83,7 +83,7 @@ def run_ground(x, y, z, method: str, params, *, noise_params=None, classificatio
     if noise_params is not None and getattr(noise_params, "enabled", True):
         from pointmill.workers.noise import classify_noise
 
-        noise = classify_noise(lx, ly, z, noise_params)
+        noise = classify_noise(lx, ly, z, noise_params, origin=(ox, oy))
     keep = ~noise
     kw = {}
     for name, arr in (("classification", classification), ("return_number", return_number),
@@ -92,7 +92,7 @@ def run_ground(x, y, z, method: str, params, *, noise_params=None, classificatio
             kw[name] = np.asarray(arr)[keep]
     ground = np.zeros(n, bool)
     if keep.any():
-        ground[keep] = classify_ground(lx[keep], ly[keep], z[keep], method, params, **kw)
+        ground[keep] = classify_ground(lx[keep], ly[keep], z[keep], method, params, origin=(ox, oy), **kw)
     return GroundRun(ground, noise, time.perf_counter() - t0)
 
 
@@ -100,8 +100,9 @@ NOISE_CLASSES = (7, 18)
 
 
 def filter_points(x, y, z, classification, return_number, number_of_returns, excluded, method: str, params,
-                  noise_params=None) -> tuple[np.ndarray, np.ndarray, float]:
-    """(ground, noise, seconds) for every point of a whole cloud in local metric coordinates.
+                  noise_params=None, origin=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray, float]:
+    """(ground, noise, seconds) for every point of a whole cloud in local metric coordinates
+    relative to ``origin`` (metres; the filters bin on the global grid, origin + local).
 
     ``excluded`` points (already noise, withheld) are neither filtered nor ground; the noise
     stage runs first when ``noise_params`` is enabled, and its points are never ground.
@@ -119,13 +120,14 @@ def filter_points(x, y, z, classification, return_number, number_of_returns, exc
         if noise_params is not None and noise_params.enabled:
             from pointmill.workers.noise import classify_noise
 
-            nz = classify_noise(lx, ly, lz, noise_params)
+            nz = classify_noise(lx, ly, lz, noise_params, origin=origin)
         keep = np.nonzero(~nz)[0]
         noise[idx[nz]] = True
         if len(keep):
             sel = idx[keep]
             g = classify_ground(x[sel], y[sel], z[sel], method, params, classification=classification[sel],
-                                return_number=return_number[sel], number_of_returns=number_of_returns[sel])
+                                origin=origin, return_number=return_number[sel],
+                                number_of_returns=number_of_returns[sel])
             ground[sel[g]] = True
     return ground, noise, time.perf_counter() - t0
 
