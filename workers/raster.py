@@ -95,15 +95,15 @@ def _flat_index(x, y, ox, oy, c0, r0, cell, h, w):
 
 
 @numba.njit(cache=True, nogil=True)
-def _extreme_per_cell(x, y, z, x0, y1, cell, h, w, sign, out):
+def _extreme_per_cell(x, y, z, ox, oy, c0, r0, cell, h, w, sign, out):
     """out[cell] = max (sign 1) or min (sign −1) of z over the points in it, binned as
     :meth:`RasterWindow.cell_index` bins (NaN propagates, as with ``np.maximum.at``)."""
     for i in range(x.shape[0]):
-        c = np.floor((x[i] - x0) / cell)
-        r = np.floor((y1 - y[i]) / cell)
-        if not (r >= 0 and r < h and c >= 0 and c < w):
+        c = np.int64(math.floor((x[i] + ox) / cell)) - c0
+        r = r0 - np.int64(math.floor((y[i] + oy) / cell))
+        if not (0 <= r < h and 0 <= c < w):
             continue
-        k = int(r) * w + int(c)
+        k = r * w + c
         o = out[k]
         v = z[i]
         if o != o:
@@ -112,24 +112,24 @@ def _extreme_per_cell(x, y, z, x0, y1, cell, h, w, sign, out):
             out[k] = v
 
 
+def _extremes(win: RasterWindow, x, y, z, sign: float, fill: float) -> np.ndarray:
+    h, w = win.shape
+    c0, r0 = win.global_corner
+    flat = np.full(h * w, fill)
+    _extreme_per_cell(np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(z, np.float64),
+                      float(win.origin[0]), float(win.origin[1]), c0, r0, float(win.cell), h, w, sign, flat)
+    flat[flat == fill] = np.nan
+    return flat.reshape(h, w)
+
+
 def highest(win: RasterWindow, x, y, z) -> np.ndarray:
     """Highest z per cell (NaN where a cell holds no point)."""
-    h, w = win.shape
-    flat = np.full(h * w, -np.inf)
-    _extreme_per_cell(np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(z, np.float64),
-                      float(win.x0), float(win.y1), float(win.cell), h, w, 1.0, flat)
-    flat[np.isneginf(flat)] = np.nan
-    return flat.reshape(h, w)
+    return _extremes(win, x, y, z, 1.0, -np.inf)
 
 
 def lowest(win: RasterWindow, x, y, z) -> np.ndarray:
     """Lowest z per cell (NaN where a cell holds no point)."""
-    h, w = win.shape
-    flat = np.full(h * w, np.inf)
-    _extreme_per_cell(np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(z, np.float64),
-                      float(win.x0), float(win.y1), float(win.cell), h, w, -1.0, flat)
-    flat[np.isposinf(flat)] = np.nan
-    return flat.reshape(h, w)
+    return _extremes(win, x, y, z, -1.0, np.inf)
 
 
 def count(win: RasterWindow, x, y) -> np.ndarray:
