@@ -124,7 +124,7 @@ def _jobs():
          {"ground": {"method": "smrf"}, "noise": {"isolated": True},
           "products": ["dsm", "dtm", "chm", "morphology"], "morphology": {**morph, "use_classes": False}}),
         ("pmf, noise with more than 8 neighbours", {"ground": {"method": "pmf"}, "noise": {"sor_k": 12}}),
-        ("csf", {"ground": {"method": "csf"}}),
+        ("csf, tiles in sub-windows (a chunk's files binned once)", {"ground": {"method": "csf"}, "chunk_points": 10_000}),
         ("ptin", {"ground": {"method": "ptin"}}),
         ("existing classes, morphology from classes, DTM from every ground point",
          {"ground": {"method": "existing"}, "dtm": {"thin": 0.0}, "classes": "truth",
