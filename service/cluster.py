@@ -66,18 +66,28 @@ def make_local_cluster(n_workers: int | None = None, **kwargs):
 
 
 #: a job expected to read at most this many points (or of one chunk) runs in this process, on threads:
-#: it would spend longer starting and stopping worker processes than computing
+#: it would spend longer starting and stopping worker processes than computing. The environment
+#: variable ``POINTMILL_INPROCESS_POINTS`` overrides it (0: always worker processes).
 SMALL_JOB_POINTS = 1_000_000
+
+
+def small_job_points() -> float:
+    v = os.environ.get("POINTMILL_INPROCESS_POINTS", "").strip()
+    try:
+        return float(v) if v else float(SMALL_JOB_POINTS)
+    except ValueError:
+        log.warning("POINTMILL_INPROCESS_POINTS=%r is not a number: using %d", v, SMALL_JOB_POINTS)
+        return float(SMALL_JOB_POINTS)
 
 
 def is_small(prepared) -> bool:
     """Whether ``prepared`` is small enough to run in-process (see :data:`SMALL_JOB_POINTS`)."""
+    limit = small_job_points()
+    if limit <= 0:
+        return False
     plan = getattr(prepared, "plan", None)
-    total = getattr(prepared, "total", None)
-    if total is not None and total <= 1:
-        return True
     try:
-        return plan is not None and float(plan.tile_points().sum()) <= SMALL_JOB_POINTS
+        return plan is not None and float(plan.tile_points().sum()) <= limit
     except Exception:  # noqa: BLE001 - a prepared job without estimates runs on processes
         return False
 
@@ -87,6 +97,14 @@ def local_options(prepared, n_workers: int | None = None) -> dict:
     if is_small(prepared):
         return {"processes": False, "n_workers": 1, "threads_per_worker": max(1, n_workers or os.cpu_count() or 1)}
     return {}
+
+
+def describe_local(opts: dict, n_workers: int | None = None) -> dict:
+    """What :func:`local_options` chose, for the report's extras (``local_cluster``)."""
+    if opts.get("processes", True) is False:
+        return {"processes": False, "threads": int(opts.get("threads_per_worker", 1)),
+                "why": f"a small job (at most {small_job_points():,.0f} points: POINTMILL_INPROCESS_POINTS)"}
+    return {"processes": True, "workers": int(opts.get("n_workers") or n_workers or os.cpu_count() or 1)}
 
 
 def connect(cleanup: contextlib.ExitStack, scheduler: str | None = None, n_workers: int | None = None,

@@ -189,9 +189,12 @@ def _cluster(scheduler, n_workers, prepared=None):
     from .cluster import connect, local_options
 
     opts = local_options(prepared, n_workers) if scheduler is None and prepared is not None else {}
+    if opts.get("processes", True) is False:
+        _err(f"a small job: running in this process on {opts['threads_per_worker']} threads "
+             f"(POINTMILL_INPROCESS_POINTS=0 starts worker processes)")
     with contextlib.ExitStack() as cleanup:
         with _sigint(signal.SIG_IGN):  # inherited by the worker processes started now
-            client = connect(cleanup, scheduler, n_workers, **opts)
+            client = connect(cleanup, scheduler, opts.pop("n_workers", n_workers), **opts)
         if scheduler is None and logging.getLogger().getEffectiveLevel() > logging.INFO:
             try:  # our own workers: a chunk cancelled by Ctrl-C is not worth a warning (-v shows it)
                 client.run(_quiet_worker_logs)

@@ -664,6 +664,7 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
 
     from .lock import output_lock
 
+    made_here = None
     with output_lock(getattr(spec, "output", None)), contextlib.ExitStack() as cleanup:
         if client is None:
             from .cluster import local_options
@@ -671,7 +672,11 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
             opts = local_options(prepared, n_workers) if scheduler is None and local else {}
             if memory_limit is not None and scheduler is None:
                 opts["memory_limit"] = memory_limit
-            client = connect(cleanup, scheduler, n_workers, **opts)
+            client = connect(cleanup, scheduler, opts.pop("n_workers", n_workers), **opts)
+            if scheduler is None:
+                from .cluster import describe_local
+
+                made_here = describe_local(opts, n_workers)
         from .cluster import watch_memory_kills
 
         watch_memory_kills(client)
@@ -696,6 +701,8 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
                     drv.final = FinishJob(JobState.FAILED, f"{type(exc).__name__}: {exc}")
         report = drv.report()
         drv.reading_report(report)
+        if made_here is not None:
+            report.extras["local_cluster"] = made_here
         if drv.watch.lost:  # nothing more can run on this client: the overviews wait for the resumed job
             return report
         finish = getattr(prepared, "finish", None)  # the mosaic's overviews, after every tile is written
