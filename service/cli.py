@@ -139,5 +139,24 @@ def describe(exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}"
 
 
+def entry() -> None:
+    """The ``pointmill`` program: :func:`main`, then a fast exit. Once every exit handler has run
+    and the output is flushed, the interpreter's own teardown (about 1.7 s after a job, freeing
+    numba's, LLVM's and Dask's objects one by one) does nothing a user needs, so it is skipped."""
+    import atexit
+    import os
+
+    rc = main()
+    try:
+        atexit._run_exitfuncs()  # logging's flush, Dask's and multiprocessing's cleanups
+        sys.stdout.flush()
+        sys.stderr.flush()
+    except BrokenPipeError:
+        _quiet_stdout()
+    except BaseException:  # noqa: BLE001 - anything odd: let the interpreter exit the slow way
+        sys.exit(rc)
+    os._exit(rc)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -92,6 +92,22 @@ def is_small(prepared) -> bool:
         return False
 
 
+def catalogue_is_small(spec) -> bool:
+    """Before planning: whether every usable file of ``spec``'s catalogue together holds at most
+    :func:`small_job_points` points (then the job will run in-process, and starting the worker
+    forkserver early would only compete with it for the cores)."""
+    limit = small_job_points()
+    if limit <= 0:
+        return False
+    try:
+        from pointmill.catalog.db import Catalog
+
+        with Catalog(spec.catalog, readonly=True) as cat:
+            return float(cat.summary()["points"]) <= limit
+    except Exception:  # noqa: BLE001 - no catalogue yet, or another store: plan first, decide then
+        return False
+
+
 def local_options(prepared, n_workers: int | None = None) -> dict:
     """LocalCluster options for ``prepared``: in-process threads for a small job, else processes."""
     if is_small(prepared):

@@ -182,13 +182,13 @@ def _sigint(handler):
 
 
 @contextlib.contextmanager
-def _cluster(scheduler, n_workers, prepared=None):
-    """A Dask client (LocalCluster unless ``scheduler``: threads of this process for a small
-    ``prepared`` job, see ``service.cluster.is_small``), whose worker processes ignore Ctrl-C: the
-    terminal sends SIGINT to the whole process group, and only this process should act on it."""
-    from .cluster import connect, local_options
+def _cluster(scheduler, n_workers, opts=None):
+    """A Dask client (LocalCluster unless ``scheduler``, with ``opts``: see
+    ``service.cluster.local_options``), whose worker processes ignore Ctrl-C: the terminal sends
+    SIGINT to the whole process group, and only this process should act on it."""
+    from .cluster import connect
 
-    opts = local_options(prepared, n_workers) if scheduler is None and prepared is not None else {}
+    opts = dict(opts or {})
     if opts.get("processes", True) is False:
         _err(f"a small job: running in this process on {opts['threads_per_worker']} threads "
              f"(POINTMILL_INPROCESS_POINTS=0 starts worker processes)")
@@ -265,9 +265,10 @@ def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=No
 
     resuming = spec.mode == "resume" and output_state(spec.output) == "mosaic"
     if scheduler is None:
-        from .cluster import prestart
+        from .cluster import catalogue_is_small, prestart
 
-        prestart()  # the local workers' forkserver imports while the job is planned
+        if not catalogue_is_small(spec):
+            prestart()  # the local workers' forkserver imports while the job is planned
     try:
         prepared = prepare_job(spec)
     except SpecError as exc:
@@ -297,9 +298,16 @@ def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=No
 
     display = None if quiet else ProgressDisplay(interval=2.0)
     _quiet_close.clear()
-    with _cluster(scheduler, n_workers, prepared) as client, _sigint(interrupted):
+    from .cluster import describe_local, local_options
+
+    opts = local_options(prepared, n_workers) if scheduler is None else {}
+    with _cluster(scheduler, n_workers, opts) as client, _sigint(interrupted):
+        if scheduler is None:
+            report_extras = {"local_cluster": describe_local(opts, n_workers)}
+        else:
+            report_extras = {}
         report = run(spec, prepared=prepared, client=client, progress=display, report_path=report_path,
-                     stop=stop)
+                     stop=stop, extras=report_extras)
         if display is not None:
             display.close()
         if spec.area is None:  # every point of the files lies in the mosaic

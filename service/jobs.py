@@ -14,7 +14,7 @@ log = logging.getLogger(__name__)
 
 
 def run(spec, *, scheduler=None, client=None, n_workers=None, progress=None, report_path=None, prepared=None,
-        limits=None, ledger=None, job_id: str | None = None, **runner_options):
+        limits=None, ledger=None, job_id: str | None = None, extras: dict | None = None, **runner_options):
     """Prepare and run ``spec`` (a :class:`~pointmill.service.spec.JobSpec`, a dict or a job file path).
 
     ``spec.mode`` says what happens to an existing output (see :mod:`service.modes`): ``full``
@@ -25,7 +25,7 @@ def run(spec, *, scheduler=None, client=None, n_workers=None, progress=None, rep
     max_in_flight, policy, chunk_fn...). Returns the :class:`~pointmill.service.report.JobReport`.
     Unless the job was halted (state ``running``: it resumes later), the report, with ``job_id``
     when given, is stored in the mosaic's ``pointmill:report`` attribute and, with
-    ``report_path``, written as JSON.
+    ``report_path``, written as JSON. ``extras`` are added to the report's extras.
     """
     from .job import prepare_job
     from .machine import JobState
@@ -35,9 +35,10 @@ def run(spec, *, scheduler=None, client=None, n_workers=None, progress=None, rep
     spec = as_spec(spec)
     t0 = time.perf_counter()
     if scheduler is None and client is None:
-        from .cluster import prestart
+        from .cluster import catalogue_is_small, prestart
 
-        prestart()  # the local workers' forkserver imports while the job is planned
+        if not catalogue_is_small(spec):
+            prestart()  # the local workers' forkserver imports while the job is planned
     if prepared is None:
         prepared = prepare_job(spec, limits=limits)
     ledger = with_mosaic_record(prepared, ledger)
@@ -51,6 +52,7 @@ def run(spec, *, scheduler=None, client=None, n_workers=None, progress=None, rep
         progress(Progress("succeeded", report.total, report.total, 0, 0, 0, report.skipped, 0,
                           time.perf_counter() - t0, 0.0, 0.0, 0.0))
     report.elapsed = report.elapsed or (time.perf_counter() - t0)
+    report.extras.update(extras or {})  # what the caller knows about the run (e.g. its local cluster)
     if report.state is JobState.RUNNING:
         return report
     d = report_dict(report, job_id)

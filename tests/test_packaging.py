@@ -33,7 +33,7 @@ def test_wheel_installs_only_the_pointmill_namespace(tmp_path):
     assert set(vendored_files()) <= static, set(vendored_files()) - static
     assert {"vendor/maplibre-gl-6.22.0/LICENSE.txt", "vendor/swagger-ui-dist-5.36.0/LICENSE"} <= static
     entry = zipfile.ZipFile(wheel).read(next(n for n in names if n.endswith("entry_points.txt"))).decode()
-    assert "pointmill = pointmill.service.cli:main" in entry
+    assert "pointmill = pointmill.service.cli:entry" in entry
 
 
 def test_public_face():
