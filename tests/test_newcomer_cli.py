@@ -212,9 +212,11 @@ def test_3_ctrl_c_stops_in_one_line_and_the_same_command_resumes(city, tmp_path)
     rc, _, err = _interrupt_after_first_chunk(cmd, env, tmp_path)
     assert rc == 130, err
     line = err.strip().splitlines()[-1]
-    m = re.fullmatch(rf"pointmill: interrupted: (\d+) of 16 chunks done and kept in {re.escape(str(out))}; run the "
+    n = int(re.search(r"^job: (\d+) chunks of 50 m tiles", err, re.M).group(1))
+    assert n == 16  # 4 x 4 tiles of data
+    m = re.fullmatch(rf"pointmill: interrupted: (\d+) of {n} chunks done and kept in {re.escape(str(out))}; run the "
                      r"same command again to resume", line)
-    assert m and 1 <= int(m.group(1)) < 16, err
+    assert m and 1 <= int(m.group(1)) < n, err
     for noise in ("Traceback", "CancelledError", "distributed", "KeyboardInterrupt"):
         assert noise not in err
     # the same command resumes, saying how many chunks it skipped
@@ -222,11 +224,11 @@ def test_3_ctrl_c_stops_in_one_line_and_the_same_command_resumes(city, tmp_path)
     assert again.returncode == 0, again.stderr
     assert f"resuming {out}: the tiles it holds as done from the same inputs are kept" in again.stderr
     done = int(m.group(1))
-    assert f"state: succeeded; 16/16 chunks: {16 - done} computed, {done} already done (skipped), 0 failed" in again.stdout
+    assert f"state: succeeded; {n}/{n} chunks: {n - done} computed, {done} already done (skipped), 0 failed" in again.stdout
     dsm = np.asarray(zarr.open_group(str(out), mode="r")["dsm"][:])
     assert np.isfinite(dsm).mean() > 0.99
     once_more = subprocess.run(cmd + ["--quiet"], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=600)
-    assert once_more.returncode == 0 and ("state: succeeded; all 16 chunks were already done from the same inputs: "
+    assert once_more.returncode == 0 and (f"state: succeeded; all {n} chunks were already done from the same inputs: "
                                           "nothing to compute (--restart recomputes everything)") in once_more.stdout
 
 
@@ -486,11 +488,11 @@ def test_8_plan_shows_the_grid_crs_output_and_the_skipped_empty_tiles(far_apart,
                    f'area = [499500, 5699500, 500600, 5700400]\n')
     capsys.readouterr()
     rc, out, err = run_cli(capsys, "plan", job)
-    lines = out.splitlines()  # the tile with the file and its 8 neighbours, which its buffer reaches
-    assert rc == 0 and len(lines) == 9 and lines[0] == "t_4999_56999  1 file(s)  urban_5000_57000.laz"
-    assert (f"job: 9 chunks of 100 m tiles (buffer 59 m), cell 1 m, CRS EPSG:25832, products dsm,dtm,chm -> "
+    lines = out.splitlines()  # the tile with the file and the 24 around it, which the 151 m buffer reaches
+    assert rc == 0 and len(lines) == 25 and lines[0] == "t_4998_56998  1 file(s)  urban_5000_57000.laz"
+    assert (f"job: 25 chunks of 100 m tiles (buffer 151 m), cell 1 m, CRS EPSG:25832, products dsm,dtm,chm -> "
             f"{tmp_path / 'o.zarr'}") in err
-    assert ("grid: 11 × 9 tiles, 1,100 × 900 cells, x 499500–500600, y 5699500–5700400; 90 tiles without data "
+    assert ("grid: 11 × 9 tiles, 1,100 × 900 cells, x 499500–500600, y 5699500–5700400; 74 tiles without data "
             "skipped") in err
 
 
@@ -506,7 +508,9 @@ def test_8_the_mosaic_report_names_transforms_quarantines_and_warnings(city, tmp
     rc, stdout, err = run_cli(capsys, "run", "--input", root / "tiles", root / "nocrs", tmp_path / "utm33", "--out",
                               out, "--tile", 100, "--scheduler", scheduler, "--quiet", "--report",
                               tmp_path / "rep.json")
-    assert rc == 0, err
+    # the file without a CRS is one of the job's inputs whose points are left out: exit code 3
+    assert rc == 3, err
+    assert "state: succeeded_with_warnings" in stdout and f"points lost (scan) {root / 'nocrs' / 'a.laz'}" in stdout
     assert "the others (EPSG:25833 (1 file)) are reprojected into it" in err
     rep = zarr.open_group(str(out), mode="r").attrs["pointmill:report"]
     assert rep == json.loads((tmp_path / "rep.json").read_text())
@@ -530,7 +534,7 @@ def test_8_a_tile_without_points_of_its_own_but_filled_terrain_is_not_reported_e
     with Catalog(tmp_path / "c.sqlite") as cat:
         scan(cat, [tmp_path / "t"])
     spec = JobSpec.parse({"catalog": str(tmp_path / "c.sqlite"), "output": str(tmp_path / "o.zarr"),
-                          "crs": "EPSG:25832", "tile": 20.0, "cell": 1.0, "buffer": 10.0,
+                          "crs": "EPSG:25832", "tile": 20.0, "cell": 1.0, "buffer": 10.0, "allow_seams": True,
                           "area": [500000.0, 5700000.0, 500140.0, 5700100.0], "products": ["dtm"]})
     results = {r.key: r for r in run_serial(spec)}
     g = zarr.open_group(str(tmp_path / "o.zarr"), mode="r")
