@@ -188,16 +188,18 @@ if __name__ == "__main__":
 """
 
 
-def memory_runs(data: Path, work: Path, limit: str, env) -> None:
+def memory_runs(data: Path, work: Path, limit: str, env, only=None) -> None:
     """Item 4 (a 500 m tile at 10 points/m² within 1 GB per worker) and issue #13.5 (a dense
     ~50 M-point chunk within a Dask memory limit): one worker, the default job, the worker's peak."""
     cases = [
-        ("tile10", build_tile10(work / "tile10"), "EPSG:25832", [500000.0, 5700000.0, 500500.0, 5700500.0], 500.0, 1.0),
-        ("dense", build_dense(data, work / "dense"), "EPSG:2154", [770000.0, 6277500.0, 771250.0, 6278750.0], 1250.0, 0.5),
+        ("tile10", build_tile10(work / "tile10") if not only or "tile10" in only else [], "EPSG:25832", [500000.0, 5700000.0, 500500.0, 5700500.0], 500.0, 1.0),
+        ("dense", build_dense(data, work / "dense") if not only or "dense" in only else [], "EPSG:2154", [770000.0, 6277500.0, 771250.0, 6278750.0], 1250.0, 0.5),
     ]
     import laspy
 
     for name, paths, crs, area, tile, cell in cases:
+        if only and name not in only:
+            continue
         db = work / f"{name}.sqlite"
         scan(paths[0].parent, db)
         n = sum(laspy.open(str(p)).header.point_count for p in paths)
@@ -230,6 +232,7 @@ def main(argv=None) -> int:
     ap.add_argument("--memory", metavar="LIMIT", default=None,
                     help="instead: one worker under this Dask memory limit (e.g. 1GiB) on a 500 m tile at 10 "
                          "points/m² and on a ~50 M-point chunk of IGN copies, and its peak memory")
+    ap.add_argument("--memory-sets", default="tile10,dense", help="with --memory: which of tile10, dense")
     args = ap.parse_args(argv)
 
     if not become_subreaper():
@@ -245,7 +248,7 @@ def main(argv=None) -> int:
     work.mkdir(parents=True, exist_ok=True)
     env = dict(os.environ)
     if args.memory:
-        memory_runs(data, work, args.memory, env)
+        memory_runs(data, work, args.memory, env, only=set(args.memory_sets.split(",")))
         return 0
     pointmill = [str(Path(sys.executable).with_name("pointmill"))]
     if not Path(pointmill[0]).exists():
