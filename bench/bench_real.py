@@ -94,15 +94,15 @@ def build_ign(data: Path, out: Path, nx: int = 4, ny: int = 4, dx: float = 150.0
     return paths
 
 
-def build_tile10(out: Path, seed: int = 16) -> list[Path]:
-    """One 500 m tile of a synthetic city at 10 points/m² with its whole 59 m buffer around it
+def build_tile10(out: Path, seed: int = 16, margin: float = 80.0) -> list[Path]:
+    """One 500 m tile of a synthetic city at 10 points/m² with ``margin`` m of data around it
     (item 4 of issue #16): the tile (500000, 5700000)-(500500, 5700500), EPSG:25832."""
     from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
 
     done = sorted(out.glob("*.laz"))
     if done:
         return done
-    bounds = (499920.0, 5699920.0, 500580.0, 5700580.0)
+    bounds = (500000.0 - margin, 5700000.0 - margin, 500500.0 + margin, 5700500.0 + margin)
     scene = make_scene(seed=seed, bounds=bounds, kind="urban")
     pts = sample_points(scene, density=8.6, seed=seed)  # 8.6 pulses/m²: 10 points/m² with the extra returns
     return write_tiles(scene, pts, out, tile=220.0)
@@ -193,6 +193,9 @@ def memory_runs(data: Path, work: Path, limit: str, env, only=None) -> None:
     ~50 M-point chunk within a Dask memory limit): one worker, the default job, the worker's peak."""
     cases = [
         ("tile10", build_tile10(work / "tile10") if not only or "tile10" in only else [], "EPSG:25832", [500000.0, 5700000.0, 500500.0, 5700500.0], 500.0, 1.0),
+        # the whole seam-free buffer (151 m) around it: 6.7 M points, over chunk_points (sub-windows)
+        ("tile10full", build_tile10(work / "tile10full", margin=160.0) if not only or "tile10full" in only else [],
+         "EPSG:25832", [500000.0, 5700000.0, 500500.0, 5700500.0], 500.0, 1.0),
         ("dense", build_dense(data, work / "dense") if not only or "dense" in only else [], "EPSG:2154", [770000.0, 6277500.0, 771250.0, 6278750.0], 1250.0, 0.5),
     ]
     import laspy
@@ -232,7 +235,7 @@ def main(argv=None) -> int:
     ap.add_argument("--memory", metavar="LIMIT", default=None,
                     help="instead: one worker under this Dask memory limit (e.g. 1GiB) on a 500 m tile at 10 "
                          "points/m² and on a ~50 M-point chunk of IGN copies, and its peak memory")
-    ap.add_argument("--memory-sets", default="tile10,dense", help="with --memory: which of tile10, dense")
+    ap.add_argument("--memory-sets", default="tile10,dense", help="with --memory: which of tile10, tile10full, dense")
     args = ap.parse_args(argv)
 
     if not become_subreaper():
