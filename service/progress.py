@@ -7,10 +7,11 @@ import time
 from dataclasses import asdict, dataclass, field
 
 
-# chunk stages in the order a chunk goes through them (workers.pipeline reports each as it starts)
-STAGES = ("read", "noise", "ground", "dsm", "dtm", "morphology", "write")
+# chunk stages in the order a chunk goes through them (workers.pipeline reports each as it starts,
+# by its type; a stage type not named here, a registered one of a user's, counts as just started)
+STAGES = ("read", "noise", "ground", "dsm", "dtm", "chm", "morphology", "write")
 # share of a chunk's time spent before each stage starts, until measured chunks say otherwise
-DEFAULT_STAGE_START = {"read": 0.0, "noise": 0.15, "ground": 0.45, "dsm": 0.6, "dtm": 0.65, "morphology": 0.85,
+DEFAULT_STAGE_START = {"read": 0.0, "noise": 0.15, "ground": 0.45, "dsm": 0.6, "dtm": 0.65, "chm": 0.8, "morphology": 0.85,
                        "write": 0.95}
 
 

@@ -108,6 +108,21 @@ def test_split_quantum_is_the_least_common_multiple_of_the_cells(city):
     assert split_quantum(_spec(root, db, "q.zarr", cell=0.25, noise={"sor_cell": 2.5, "low_cell": 0.75})) == 15.0
 
 
+def test_only_jobs_of_point_and_raster_stages_split_their_chunks(city):
+    """Noise and ground run per sub-window, DSM/DTM/CHM once from their results; a stage that
+    needs the chunk's points at once (morphology), or a point stage after a raster stage, keeps
+    every chunk whole."""
+    from pointmill.workers.stages import make_stage, splittable
+
+    root, db = city
+    assert splittable(_spec(root, db, "s.zarr").stages)
+    morph = _spec(root, db, "m.zarr", products=["dsm", "dtm", "chm", "morphology"], chunk_points=10_000)
+    assert not splittable(morph.stages)
+    assert {t.split for t in prepare_job(morph, create_output=False).tasks()} == {1}
+    assert not splittable([make_stage({"type": "dsm"}), make_stage({"type": "noise"})])
+    assert splittable([make_stage({"type": "noise"}), make_stage({"type": "dsm"})])
+
+
 @pytest.mark.slow
 def test_a_tile_in_sub_windows_equals_the_tile_whole(city):
     root, db = city

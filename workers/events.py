@@ -15,8 +15,9 @@ _local = threading.local()
 
 
 def stage(name: str, **info) -> None:
-    """The current chunk enters stage ``name`` (``read``, ``noise``, ``ground``, ``dsm``, ``dtm``,
-    ``morphology``, ``write``); ``info`` holds plain numbers (e.g. ``points`` read)."""
+    """The current chunk enters stage ``name`` (``read``, then each of the job's stages by its type:
+    ``noise``, ``ground``, ``dsm``, ``dtm``, ``chm``, ``morphology``; then ``write``); ``info`` holds plain numbers
+    (e.g. ``points`` read)."""
     sink = getattr(_local, "sink", None)
     if sink is None:
         return

@@ -1,4 +1,4 @@
-"""One chunk, end to end: read → noise → ground → rasterise (→ morphology) → write.
+"""One chunk, end to end: read → the job's stages, in order (:mod:`workers.stages`) → write.
 
 :func:`run_chunk` is the task every Dask worker runs. Its inputs are a
 :class:`catalog.plan.ChunkTask` (the tile, its buffered box and the files that feed it)
@@ -13,7 +13,7 @@ import os
 import socket
 import time
 from dataclasses import dataclass, field, replace
-from typing import Any
+from functools import cached_property
 
 import numpy as np
 
@@ -22,33 +22,29 @@ from pointmill.catalog.plan import ChunkTask
 from pointmill.errors import UnreadableFileError
 
 from . import raster
-from .events import stage
-from .chunk import CLASS_GROUND, CLASS_NOISE, PointChunk
+from .chunk import PointChunk
+from .events import stage as stage_event
 from .reader import read_chunk
-from .writer import DTM_FILLED, MosaicWriter
+from .stages import Layer, Stage, stage_windows
+from .writer import MosaicWriter
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
 class JobContext:
-    """What a worker needs to process any chunk of one job. Picklable."""
+    """What a worker needs to process any chunk of one job. Picklable.
+
+    ``stages`` run in order (:class:`workers.stages.Stage`); the layers of the stage types in
+    ``products`` are written into the mosaic.
+    """
 
     output: str
     layout: MosaicLayout
     crs_wkt: str
+    stages: tuple[Stage, ...]
     products: tuple[str, ...]
     buffer: float
-    ground_method: str
-    ground_params: Any
-    noise_params: Any
-    dsm_fill_holes: int = 3
-    dtm_max_edge: float | None = None
-    dtm_fill: str = "nearest"
-    dtm_thin: float = 0.0
-    dtm_max_gap: float = 50.0
-    dtm_max_fill: float = 10.0
-    morphology_params: Any = None
     grid_dir: str | None = None
     # ((source CRS WKT, catalog.transform.TransformPlan), ...): the operation chosen for each source CRS
     # when the job was prepared (PROJ's choice as a pipeline string, or the user's Helmert); workers
@@ -61,11 +57,24 @@ class JobContext:
     def window(self) -> raster.RasterWindow:
         return raster.RasterWindow(self.window_tile or self.layout.grid.tile, self.layout.grid.cell, self.buffer)
 
-    def dtm_margin(self) -> float:
-        """Metres beyond the tile where the DTM is needed (the morphology stage's reach)."""
-        if "morphology" in self.products:
-            return self.morphology_params.neighbourhood(self.layout.grid.cell) + 3 * self.layout.grid.cell
-        return 0.0
+    @cached_property
+    def stage_windows(self) -> tuple[tuple[float, float], ...]:
+        """Per stage, (final, margin): see :func:`workers.stages.stage_windows`."""
+        return tuple(stage_windows(self.stages, self.layout.grid.cell, self.buffer))
+
+    @cached_property
+    def outputs(self) -> tuple[Layer, ...]:
+        """The layers the mosaic stores: those of the stages in ``products``, in stage order."""
+        return tuple(a for s in self.stages if s.type in self.products for a in s.outputs(self.layout))
+
+    def stage(self, type_: str) -> Stage | None:
+        """This job's stage of ``type_``, or None."""
+        return next((s for s in self.stages if s.type == type_), None)
+
+    @property
+    def ground_method(self) -> str | None:
+        g = self.stage("ground")
+        return g.method if g is not None else None
 
 
 @dataclass
@@ -92,115 +101,50 @@ class ChunkProducts:
     timings: dict[str, float]
 
 
-def _near_tile(chunk: PointChunk, reach: float) -> np.ndarray:
-    """Mask of the points within ``reach`` m of the tile (in x and in y)."""
-    x0, y0, x1, y1 = chunk.local_tile_bounds
-    return (chunk.x >= x0 - reach) & (chunk.x <= x1 + reach) & (chunk.y >= y0 - reach) & (chunk.y <= y1 + reach)
-
-
-def classify_points(chunk: PointChunk, ctx: JobContext):
-    """The noise and ground stages: (classes, valid (not noise), ground, timings) of every point.
-
-    The noise stage sees all the points, the ground filter those within ``buffer − noise reach``
-    of the tile (further out the noise verdicts are not final)."""
-    from pointmill.workers.ground import classify_ground
-    from pointmill.workers.noise import classify_noise
-
-    t = {}
-    tic = time.perf_counter()
-    cls = chunk.classification.copy()
-    noise_params = ctx.noise_params
-    if len(chunk) and getattr(noise_params, "enabled", True):
-        stage("noise")
-        noise = classify_noise(chunk.x, chunk.y, chunk.z, noise_params, origin=chunk.origin)
-        cls[noise] = CLASS_NOISE
-    t["noise"] = time.perf_counter() - tic
-
-    stage("ground")
-    tic = time.perf_counter()
-    valid = cls != CLASS_NOISE
-    ground = np.zeros(len(chunk), bool)
-    n_reach = noise_params.neighbourhood() if getattr(noise_params, "enabled", True) else 0.0
-    usable = valid & _near_tile(chunk, ctx.buffer - n_reach) if ctx.buffer - n_reach > 0 else valid
-    if usable.any():  # a rule on the chunk's point count would not be local
-        g = classify_ground(chunk.x[usable], chunk.y[usable], chunk.z[usable], ctx.ground_method, ctx.ground_params,
-                            classification=chunk.classification[usable], return_number=chunk.return_number[usable],
-                            number_of_returns=chunk.number_of_returns[usable], origin=chunk.origin)
-        ground[np.nonzero(usable)[0][g]] = True
-    cls[ground] = CLASS_GROUND
-    cls[valid & ~ground & (cls == CLASS_GROUND)] = 1  # a file's ground the filter rejected
-    t["ground"] = time.perf_counter() - tic
-    return cls, valid, ground, t
+def _run_stages(chunk: PointChunk, layers: dict, ctx: JobContext, win, which, timings: dict):
+    """Run the job's stages of indices ``which`` in order on ``chunk`` (``win``: its window, origin set),
+    each given its (final, margin) (:func:`workers.stages.stage_windows`); their times add into ``timings``."""
+    for i in which:
+        stage = ctx.stages[i]
+        final, margin = ctx.stage_windows[i]
+        stage_event(stage.type)  # progress: the chunk enters this stage
+        tic = time.perf_counter()
+        chunk, layers = stage(chunk, layers, replace(win, final=final, margin=margin))
+        _add(timings, stage.type, time.perf_counter() - tic)
+    return chunk, layers
 
 
 def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     """Every stage between reading and writing, on an in-memory chunk (pure: no I/O).
 
-    Each stage sees the points that can matter to the next (:func:`classify_points`), the DTM
-    the ground points within its own reach of the cells it computes.
+    The stages run in the job's order, each given the chunk's window with how far beyond
+    the tile its inputs are final and how far later stages need its results
+    (:func:`workers.stages.stage_windows`): the ground filter sees the points within
+    ``buffer − noise reach`` of the tile, the DTM covers the tile plus what morphology needs.
     """
+    t: dict[str, float] = {}
     win = replace(ctx.window, origin=tuple(chunk.origin))
-    cls, valid, ground, t = classify_points(chunk, ctx)
-
-    layers: dict[str, np.ndarray] = {}
-    tic = time.perf_counter()
-    want_dsm = bool({"dsm", "chm", "morphology"} & set(ctx.products))
-    want_dtm = bool({"dtm", "chm", "morphology"} & set(ctx.products))
-    top = None
-    if want_dsm or want_dtm:
-        top = raster.highest(win, chunk.x[valid], chunk.y[valid], chunk.z[valid])
-    if want_dsm:
-        stage("dsm")
-        layers["dsm"] = raster.fill_small_holes(top, ctx.dsm_fill_holes)
-    t["dsm"] = time.perf_counter() - tic
-    tic = time.perf_counter()
-    if want_dtm:
-        stage("dtm")
-        # only the tile is interpolated, unless the morphology stage needs heights above
-        # ground across the buffer; cells with returns are filled as far as max_gap
-        d = raster.dtm(win, chunk.x[ground], chunk.y[ground], chunk.z[ground], max_gap=ctx.dtm_max_gap,
-                       max_edge=ctx.dtm_max_edge, max_fill=ctx.dtm_max_fill, fill=ctx.dtm_fill,
-                       margin=ctx.dtm_margin(), thin=ctx.dtm_thin, data=np.isfinite(top))
-        layers["dtm"] = d.z
-        layers[DTM_FILLED] = d.flag
-    t["dtm"] = time.perf_counter() - tic
-    if want_dsm and want_dtm:
-        layers["chm"] = raster.chm(layers["dsm"], layers["dtm"])
-    out = PointChunk(chunk.x, chunk.y, chunk.z, cls, chunk.return_number, chunk.number_of_returns,
-                     chunk.origin, chunk.bounds, chunk.tile_bounds, chunk.crs_wkt, chunk.extra)
-    if "morphology" in ctx.products:
-        stage("morphology")
-        tic = time.perf_counter()
-        from .morphology_stage import morphology_layers
-
-        layers.update(morphology_layers(out, layers, ctx))
-        t["morphology"] = time.perf_counter() - tic
-    return ChunkProducts(out, layers, t)
-
-
-_UINT8_LAYERS = {DTM_FILLED, "building_mask", "vegetation_mask"}
-_MORPH_BASE = {"building_height", "building_mask", "vegetation_mask"}
+    chunk, layers = _run_stages(chunk, {}, ctx, win, range(len(ctx.stages)), t)
+    return ChunkProducts(chunk, layers, t)
 
 
 def crop_tile(ctx: JobContext, layers: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """The tile proper of each buffered base-grid layer the mosaic stores, in its dtype."""
+    """The tile proper of each layer the mosaic stores, in its dtype (a layer a stage did not make: its fill)."""
     rs, cs = ctx.window.tile_slice
-    wanted = set(ctx.products)
-    if "dtm" in wanted:
-        wanted.add(DTM_FILLED)
-    if "morphology" in wanted:
-        wanted |= _MORPH_BASE
     out = {}
-    for name, arr in layers.items():
-        if name.startswith("morph:"):
-            if "morphology" in wanted:
-                out[name[len("morph:"):]] = arr  # already on the tile's morphology grid
-            continue
-        if name not in wanted:
-            continue
-        tile = arr[..., rs, cs]
-        out[name] = tile.astype(np.uint8 if name in _UINT8_LAYERS else np.float32)
+    for a in ctx.outputs:
+        arr = layers.get(a.name)
+        if arr is None:
+            out[a.name] = _filled(a, a.chunk_per_tile)
+        elif a.grid == "base":
+            out[a.name] = arr[..., rs, cs].astype(a.dtype)
+        else:  # already the tile's cells of its own grid
+            out[a.name] = arr.astype(a.dtype, copy=False)
     return out
+
+
+def _filled(a: Layer, shape) -> np.ndarray:
+    return np.full(shape, a.fill, np.dtype(a.dtype))
 
 
 _writers: dict[tuple, MosaicWriter] = {}  # per process: (output, mosaic id, layout) -> writer
@@ -235,12 +179,12 @@ def run_chunk(task: ChunkTask, ctx: JobContext, bins: dict | None = None, skip: 
     windows = task.windows()
     local = None
     try:
-        stage("read")
+        stage_event("read")
         if len(windows) == 1:
             chunk, st = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms, bins=bins, skip=skip)
             timings["read"] = time.perf_counter() - t0
             _merge_stats(stats, skipped, st)
-            stage("read", points=int(stats["points_read"]), done=True)
+            stage_event("read", points=int(stats["points_read"]), done=True)
             n_tile = int(chunk.in_tile().sum()) if len(chunk) else 0
             if len(chunk):
                 prod = process_points(chunk, ctx)
@@ -252,7 +196,7 @@ def run_chunk(task: ChunkTask, ctx: JobContext, bins: dict | None = None, skip: 
         else:
             bins, local = _bin_locally(task, ctx, dict(bins or {}), skip or {}, timings)
             layers, n_tile = _split_layers(task, ctx, windows, bins, skip, timings, stats, skipped)
-        stage("write")
+        stage_event("write")
         tic = time.perf_counter()
         tiles = crop_tile(ctx, layers)
         _writer(ctx).write_tile(task.ti, task.tj, tiles)
@@ -305,16 +249,24 @@ def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings
 
     The tile's buffered box is partitioned among the sub-windows (each owns its part of the tile,
     and the border ones the adjacent part of the buffer); each reads its part plus the full
-    buffer around it, so the noise and ground classes of the points it owns are those of a
-    whole-tile run (every stage is seam-free). Its owned points then go into the tile's highest
-    returns (exact in any order) and its owned ground points, thinned (per square of the global
-    grid, so exactly as a whole run thins them), into the TIN of the whole tile, built once at the
-    end. Memory: one sub-window's points, the tile's rasters and the thinned ground.
+    buffer around it and runs the job's point stages (``split_mode`` "points": noise, ground), so
+    the classes of the points it owns are those of a whole-tile run (every stage is seam-free).
+    Its owned non-noise points then go into the tile's highest returns (exact in any order) and
+    its owned ground points, thinned as the DTM stage thins them (per square of the global grid,
+    so exactly as a whole run thins them), into one chunk of the tile's ground; the raster stages
+    ("rasters": DSM, DTM, CHM) run once on it at the end. Memory: one sub-window's points, the
+    tile's rasters and the thinned ground.
     """
+    from .chunk import CLASS_GROUND, CLASS_NOISE
+    from .stages.dsm import HIGHEST
+
     ox, oy = task.tile_bounds[0], task.tile_bounds[1]
     win = replace(ctx.window, origin=(ox, oy))  # the whole tile's window
-    want_dsm = bool({"dsm", "chm"} & set(ctx.products))
-    want_dtm = bool({"dtm", "chm"} & set(ctx.products))
+    modes = [s.split_mode for s in ctx.stages]
+    point_stages = [i for i, m in enumerate(modes) if m == "points"]
+    raster_stages = [i for i, m in enumerate(modes) if m == "rasters"]
+    dtm = ctx.stage("dtm")
+    thin = dtm.thin if dtm is not None else 0.0
     k = task.split
     high = np.full(win.shape, np.nan)
     gx, gy, gz = [], [], []
@@ -326,16 +278,14 @@ def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings
                                window=(key, bounds, tile_bounds), skip=skip)
         _add(timings, "read", time.perf_counter() - tic)
         _merge_stats(stats, skipped, st)
-        stage("read", points=int(stats["points_read"]))
+        stage_event("read", points=int(stats["points_read"]))
         if not len(chunk):
             continue
         seen = True
         wctx = replace(ctx, window_tile=tile_bounds[2] - tile_bounds[0])
         n_tile += int(chunk.in_tile().sum())
-        cls, valid, ground, t = classify_points(chunk, wctx)
-        for name, v in t.items():
-            _add(timings, name, v)
-        stage("dsm")
+        chunk, _ = _run_stages(chunk, {}, wctx, replace(wctx.window, origin=tuple(chunk.origin)), point_stages,
+                               timings)
         tic = time.perf_counter()
         dx, dy = tile_bounds[0] - ox, tile_bounds[1] - oy  # exact: both are whole multiples of the cells
         x, y = chunk.x + dx, chunk.y + dy  # local to the tile's corner, as a whole-tile read gives them
@@ -348,39 +298,32 @@ def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings
             own &= y >= dy
         if c < k - 1:
             own &= y < tile_bounds[3] - oy
-        if want_dsm or want_dtm:
-            v = own & valid
+        cls = chunk.classification
+        if raster_stages:
+            v = own & (cls != CLASS_NOISE)
             high = np.fmax(high, raster.highest(win, x[v], y[v], chunk.z[v]))
-        if want_dtm:
-            g = own & ground
-            if ctx.dtm_thin > 0 and g.any():
-                tx, ty, tz = raster.thin_nearest_centre(x[g], y[g], chunk.z[g], ctx.dtm_thin * win.cell, win.origin)
+        if dtm is not None:
+            g = own & (cls == CLASS_GROUND)
+            if thin > 0 and g.any():
+                tx, ty, tz = raster.thin_nearest_centre(x[g], y[g], chunk.z[g], thin * win.cell, win.origin)
             else:
                 tx, ty, tz = x[g], y[g], chunk.z[g]
             gx.append(tx)
             gy.append(ty)
             gz.append(tz)
-        _add(timings, "dsm", time.perf_counter() - tic)
-        del chunk, x, y, cls, valid, ground
-    stage("read", points=int(stats["points_read"]), done=True)
+        _add(timings, "dsm", time.perf_counter() - tic)  # the highest returns, as in the DSM stage
+        del chunk, x, y, cls
+    stage_event("read", points=int(stats["points_read"]), done=True)
     if not seen:  # no point anywhere in the buffered box: as a whole-tile run, empty layers
         return _empty_layers(ctx), 0
-    layers: dict[str, np.ndarray] = {}
-    tic = time.perf_counter()
-    if want_dsm:
-        layers["dsm"] = raster.fill_small_holes(high, ctx.dsm_fill_holes)
-    _add(timings, "dsm", time.perf_counter() - tic)
-    tic = time.perf_counter()
-    if want_dtm:
-        stage("dtm")
-        cat = [np.concatenate(v) if v else np.empty(0) for v in (gx, gy, gz)]
-        d = raster.dtm(win, *cat, max_gap=ctx.dtm_max_gap, max_edge=ctx.dtm_max_edge, max_fill=ctx.dtm_max_fill,
-                       fill=ctx.dtm_fill, margin=ctx.dtm_margin(), thin=ctx.dtm_thin, data=np.isfinite(high))
-        layers["dtm"] = d.z
-        layers[DTM_FILLED] = d.flag
-    _add(timings, "dtm", time.perf_counter() - tic)
-    if want_dsm and want_dtm:
-        layers["chm"] = raster.chm(layers["dsm"], layers["dtm"])
+    # the tile's thinned ground as one chunk (the raster stages read its ground points and,
+    # through HIGHEST, the highest non-noise return of each cell)
+    gx, gy, gz = (np.concatenate(v) if v else np.empty(0) for v in (gx, gy, gz))
+    n = len(gx)
+    ground = PointChunk(gx, gy, gz, np.full(n, CLASS_GROUND, np.uint8), np.ones(n, np.uint8), np.ones(n, np.uint8),
+                        (ox, oy), tuple(task.bounds), tuple(task.tile_bounds), ctx.crs_wkt)
+    _, layers = _run_stages(ground, {HIGHEST: high}, ctx, win, raster_stages, timings)
+    layers.pop(HIGHEST, None)
     return layers, n_tile
 
 
@@ -423,12 +366,8 @@ def _drop_blocks(bins, windows, local) -> None:
 
 
 def _empty_layers(ctx: JobContext) -> dict[str, np.ndarray]:
+    """What the stages' layers hold for a chunk without points: their fill, over the buffered
+    window for base-grid layers, over the tile for the others."""
     shape = ctx.window.shape
-    layers = {p: np.full(shape, np.nan) for p in ("dsm", "dtm", "chm") if p in ctx.products}
-    if "dtm" in ctx.products:
-        layers[DTM_FILLED] = np.full(shape, 255, np.uint8)
-    if "morphology" in ctx.products:
-        from .morphology_stage import empty_morphology_layers
-
-        layers.update(empty_morphology_layers(ctx))
-    return layers
+    return {a.name: _filled(a, (a.chunk_per_tile[:-2] + shape) if a.grid == "base" else a.chunk_per_tile)
+            for a in ctx.outputs}

@@ -1,0 +1,466 @@
+"""Exact k nearest neighbours of airborne point clouds: a numba grid search (the noise tests'; buildings still has its own, to move here).
+
+Points are sorted by cell and by z within a cell; cells are pruned by their points' bounding
+boxes and scanned only in the z slab that can still hold a neighbour, ring by ring until the
+k-th distance is certain. Several times faster than a k-d tree on airborne clouds; the result
+does not depend on the cell size.
+"""
+from __future__ import annotations
+
+import math
+
+import numba
+import numpy as np
+
+__all__ = ["knn", "knn_mean"]
+
+
+@numba.njit(cache=True, nogil=True)
+def _grid_sort(px, py, pz, cell, ncx, ncy):
+    """Points sorted by grid cell (counting sort; cell (i, j) holds int(px / cell) == i,
+    int(py / cell) == j, clamped to the grid) and by z within a cell.
+
+    Returns the order, the cell starts (ncx·ncy + 1), the sorted coordinates and the
+    bounding box of each cell's points (x min, x max, y min, y max, z min, z max; empty
+    cells: +inf, −inf, so that every distance to them is inf)."""
+    n = px.shape[0]
+    ncell = ncx * ncy
+    cid = np.empty(n, np.int64)
+    start = np.zeros(ncell + 1, np.int64)
+    for i in range(n):
+        c = min(int(px[i] / cell), ncx - 1) + min(int(py[i] / cell), ncy - 1) * ncx
+        cid[i] = c
+        start[c + 1] += 1
+    for c in range(ncell):
+        start[c + 1] += start[c]
+    pos = start[:-1].copy()
+    order = np.empty(n, np.int64)
+    zs = np.empty(n)
+    for i in range(n):
+        c = cid[i]
+        order[pos[c]] = i
+        zs[pos[c]] = pz[i]
+        pos[c] += 1
+    for c in range(ncell):  # by z within a cell (stable: ties keep the input order)
+        lo, hi = start[c], start[c + 1]
+        if hi - lo <= 48:
+            for a in range(lo + 1, hi):
+                v = order[a]
+                zv = zs[a]
+                b = a - 1
+                while b >= lo and zs[b] > zv:
+                    order[b + 1] = order[b]
+                    zs[b + 1] = zs[b]
+                    b -= 1
+                order[b + 1] = v
+                zs[b + 1] = zv
+        else:
+            o = np.argsort(zs[lo:hi], kind="mergesort")
+            seg = order[lo:hi][o]
+            zseg = zs[lo:hi][o]
+            order[lo:hi] = seg
+            zs[lo:hi] = zseg
+    xs = np.empty(n)
+    ys = np.empty(n)
+    for a in range(n):
+        i = order[a]
+        xs[a] = px[i]
+        ys[a] = py[i]
+    box = np.empty((ncell, 6))
+    for c in range(ncell):
+        x0 = np.inf
+        x1 = -np.inf
+        y0 = np.inf
+        y1 = -np.inf
+        for a in range(start[c], start[c + 1]):
+            x0 = min(x0, xs[a])
+            x1 = max(x1, xs[a])
+            y0 = min(y0, ys[a])
+            y1 = max(y1, ys[a])
+        box[c, 0] = x0
+        box[c, 1] = x1
+        box[c, 2] = y0
+        box[c, 3] = y1
+        box[c, 4] = zs[start[c]] if start[c + 1] > start[c] else np.inf
+        box[c, 5] = zs[start[c + 1] - 1] if start[c + 1] > start[c] else -np.inf
+    return order, start, xs, ys, zs, box
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _mean_as_numpy(v, m):
+    """``v[:m].mean()`` with numpy's own summation order (pairwise: eight partial sums for
+    8 <= m <= 128), so that the result is bit-for-bit numpy's."""
+    if m < 8:
+        s = 0.0
+        for t in range(m):
+            s += v[t]
+        return s / m
+    r0, r1, r2, r3, r4, r5, r6, r7 = v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7]
+    t = 8
+    while t < m - (m % 8):
+        r0 += v[t]
+        r1 += v[t + 1]
+        r2 += v[t + 2]
+        r3 += v[t + 3]
+        r4 += v[t + 4]
+        r5 += v[t + 5]
+        r6 += v[t + 6]
+        r7 += v[t + 7]
+        t += 8
+    s = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while t < m:
+        s += v[t]
+        t += 1
+    return s / m
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _lower_bound(zs, a0, a1, v):
+    """First index in [a0, a1) (a0 < a1) with zs >= v, a1 if none (branch-free halving)."""
+    n = a1 - a0
+    base = a0
+    while n > 1:
+        half = n >> 1
+        base = base + half if zs[base + half] < v else base
+        n -= half
+    return base + (1 if zs[base] < v else 0)
+
+
+# ring 1 around a cell, nearest cells first for a point in the cell's (−x, −y) quarter
+# (mirrored for the other quarters)
+_RING1 = np.array([[-1, 0], [0, -1], [-1, -1], [1, 0], [0, 1], [-1, 1], [1, -1], [1, 1]], np.int64)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _ring_cells(ring, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1):
+    """The cells of ring ``r`` around cell (ci, cj) into ``ring``; their number."""
+    nring = 0
+    if r == 1:
+        sx = 1 if ex0 < ex1 else -1
+        sy = 1 if ey0 < ey1 else -1
+        for q in range(8):
+            ii = ci + sx * _RING1[q, 0]
+            jj = cj + sy * _RING1[q, 1]
+            if 0 <= ii < ncx and 0 <= jj < ncy:
+                ring[nring] = jj * ncx + ii
+                nring += 1
+        return nring
+    for jj in range(max(cj - r, 0), min(cj + r, ncy - 1) + 1):
+        step = 1 if (jj == cj - r or jj == cj + r) else 2 * r
+        ii = ci - r
+        while ii <= ci + r:
+            if 0 <= ii < ncx:
+                ring[nring] = jj * ncx + ii
+                nring += 1
+            ii += step
+    return nring
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _unvisited_reach(r, ci, cj, ncx, ncy, cell, ex0, ex1, ey0, ey1):
+    """Every point outside rings 0..r lies further (horizontally) than this; inf when no
+    cell is left."""
+    reach = np.inf
+    if ci - r > 0:
+        reach = min(reach, ex0 + r * cell)
+    if ci + r < ncx - 1:
+        reach = min(reach, ex1 + r * cell)
+    if cj - r > 0:
+        reach = min(reach, ey0 + r * cell)
+    if cj + r < ncy - 1:
+        reach = min(reach, ey1 + r * cell)
+    return reach
+
+
+# Both kernels below visit the point's own cell, then rings of cells around it until the
+# k-th distance is certain. A cell is skipped when the bounding box of its points is
+# already further than the current k-th distance; otherwise it is scanned from the
+# point's height up and down (cells are sorted by z), each way until the z offset alone
+# rules out the rest. These tests are exact in floating point (a bound computed from
+# coordinates no further than a point's is never above that point's distance); only the
+# ring bound, derived from cell indices, gets a 1 µm slack.
+_SLACK = 1e-6
+
+
+@numba.njit(cache=True, nogil=True)
+def _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, nmean, cap, jcol, out_mean, out_j):
+    """The SOR's k-NN statistics for k <= 8, the k smallest squared distances held in
+    registers (b0 <= … <= b7, branch-free insertion; for k < 8 the first 8 − k slots
+    hold −inf). Writes, at row ``order[i]``, ``out_mean`` = mean of min(distance,
+    ``cap``) over the ``nmean`` nearest and, when ``jcol`` >= 0, ``out_j`` = distance of
+    neighbour ``jcol`` (inf beyond ``bound``)."""
+    b2 = bound * bound
+    thr0 = np.nextafter(b2, np.inf)  # "none yet": every point within the bound gets in
+    maxring = int(math.ceil((bound + _SLACK) / cell)) + 1
+    vals = np.empty(8)
+    ring = np.empty(8 * maxring + 8, np.int64)
+    lo_slot = 8 - k
+    ninf = -np.inf
+    for cj in range(ncy):
+        for ci in range(ncx):
+            c0 = cj * ncx + ci
+            s0 = start[c0]
+            s1 = start[c0 + 1]
+            for i in range(s0, s1):
+                b0 = ninf if lo_slot > 0 else thr0
+                b1 = ninf if lo_slot > 1 else thr0
+                b2_ = ninf if lo_slot > 2 else thr0
+                b3 = ninf if lo_slot > 3 else thr0
+                b4 = ninf if lo_slot > 4 else thr0
+                b5 = ninf if lo_slot > 5 else thr0
+                b6 = ninf if lo_slot > 6 else thr0
+                b7 = thr0
+                xi, yi, zi = xs[i], ys[i], zs[i]
+                # own cell, from the point up, then down
+                for j in range(i + 1, s1):
+                    dz = zs[j] - zi
+                    if dz * dz >= b7:
+                        break
+                    dx = xs[j] - xi
+                    dy = ys[j] - yi
+                    d2 = dx * dx + dy * dy
+                    d2 += dz * dz
+                    b7 = min(b7, max(b6, d2))
+                    b6 = min(b6, max(b5, d2))
+                    b5 = min(b5, max(b4, d2))
+                    b4 = min(b4, max(b3, d2))
+                    b3 = min(b3, max(b2_, d2))
+                    b2_ = min(b2_, max(b1, d2))
+                    b1 = min(b1, max(b0, d2))
+                    b0 = min(b0, d2)
+                for j in range(i - 1, s0 - 1, -1):
+                    dz = zs[j] - zi
+                    if dz * dz >= b7:
+                        break
+                    dx = xs[j] - xi
+                    dy = ys[j] - yi
+                    d2 = dx * dx + dy * dy
+                    d2 += dz * dz
+                    b7 = min(b7, max(b6, d2))
+                    b6 = min(b6, max(b5, d2))
+                    b5 = min(b5, max(b4, d2))
+                    b4 = min(b4, max(b3, d2))
+                    b3 = min(b3, max(b2_, d2))
+                    b2_ = min(b2_, max(b1, d2))
+                    b1 = min(b1, max(b0, d2))
+                    b0 = min(b0, d2)
+                ex0 = xi - ci * cell
+                ex1 = (ci + 1) * cell - xi
+                ey0 = yi - cj * cell
+                ey1 = (cj + 1) * cell - yi
+                r = 0
+                while True:
+                    reach = _unvisited_reach(r, ci, cj, ncx, ncy, cell, ex0, ex1, ey0, ey1) - _SLACK
+                    if reach == np.inf or r >= maxring or (reach > 0.0 and reach * reach >= b7):
+                        break
+                    r += 1
+                    nring = _ring_cells(ring, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1)
+                    for q in range(nring):
+                        c = ring[q]
+                        gx = max(max(box[c, 0] - xi, xi - box[c, 1]), 0.0)
+                        gy = max(max(box[c, 2] - yi, yi - box[c, 3]), 0.0)
+                        g2 = gx * gx + gy * gy
+                        gz = max(max(box[c, 4] - zi, zi - box[c, 5]), 0.0)
+                        if g2 + gz * gz >= b7:
+                            continue
+                        a0 = start[c]
+                        a1 = start[c + 1]
+                        m = _lower_bound(zs, a0, a1, zi)
+                        for j in range(m, a1):
+                            dz = zs[j] - zi
+                            if g2 + dz * dz >= b7:
+                                break
+                            dx = xs[j] - xi
+                            dy = ys[j] - yi
+                            d2 = dx * dx + dy * dy
+                            d2 += dz * dz
+                            b7 = min(b7, max(b6, d2))
+                            b6 = min(b6, max(b5, d2))
+                            b5 = min(b5, max(b4, d2))
+                            b4 = min(b4, max(b3, d2))
+                            b3 = min(b3, max(b2_, d2))
+                            b2_ = min(b2_, max(b1, d2))
+                            b1 = min(b1, max(b0, d2))
+                            b0 = min(b0, d2)
+                        for j in range(m - 1, a0 - 1, -1):
+                            dz = zs[j] - zi
+                            if g2 + dz * dz >= b7:
+                                break
+                            dx = xs[j] - xi
+                            dy = ys[j] - yi
+                            d2 = dx * dx + dy * dy
+                            d2 += dz * dz
+                            b7 = min(b7, max(b6, d2))
+                            b6 = min(b6, max(b5, d2))
+                            b5 = min(b5, max(b4, d2))
+                            b4 = min(b4, max(b3, d2))
+                            b3 = min(b3, max(b2_, d2))
+                            b2_ = min(b2_, max(b1, d2))
+                            b1 = min(b1, max(b0, d2))
+                            b0 = min(b0, d2)
+                vals[0] = b0
+                vals[1] = b1
+                vals[2] = b2_
+                vals[3] = b3
+                vals[4] = b4
+                vals[5] = b5
+                vals[6] = b6
+                vals[7] = b7
+                for t in range(k):  # the k real slots, as distances
+                    d2 = vals[lo_slot + t]
+                    vals[t] = math.sqrt(d2) if d2 <= b2 else np.inf
+                o = order[i]
+                if jcol >= 0:
+                    out_j[o] = vals[jcol]
+                for t in range(nmean):
+                    vals[t] = min(vals[t], cap)
+                out_mean[o] = _mean_as_numpy(vals, nmean)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _scan_slab(xs, ys, zs, i, xi, yi, zi, g2, j0, j1, step, k, bd, bi):
+    """Candidates j0, j0 + step, … (not j1) of a z-sorted cell, away from zi, until the z
+    gap alone (with g2, the cell's squared horizontal distance) beats the k-th distance;
+    closer ones are inserted into the sorted (bd, bi)."""
+    for j in range(j0, j1, step):
+        dz = zs[j] - zi
+        if g2 + dz * dz >= bd[k - 1]:
+            break
+        if j == i:
+            continue
+        dx = xs[j] - xi
+        dy = ys[j] - yi
+        d2 = dx * dx + dy * dy
+        d2 += dz * dz
+        if d2 < bd[k - 1]:
+            t = k - 1
+            while t > 0 and bd[t - 1] > d2:
+                bd[t] = bd[t - 1]
+                bi[t] = bi[t - 1]
+                t -= 1
+            bd[t] = d2
+            bi[t] = j
+
+
+@numba.njit(cache=True, nogil=True)
+def _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, full, out_d, out_i,
+                nmean, cap, jcol, out_mean, out_j):
+    """The same search for any k, with the neighbours' indices. ``full``: write the k
+    distances (inf beyond ``bound``) and original indices (−1) to row ``order[i]`` of
+    ``out_d`` / ``out_i``; otherwise what :func:`_knn8_kernel` writes."""
+    b2 = bound * bound
+    thr0 = np.nextafter(b2, np.inf)
+    maxring = int(math.ceil((bound + _SLACK) / cell)) + 1
+    bd = np.empty(k)
+    bi = np.empty(k, np.int64)
+    vals = np.empty(k)
+    ring = np.empty(8 * maxring + 8, np.int64)
+    for cj in range(ncy):
+        for ci in range(ncx):
+            c0 = cj * ncx + ci
+            s0 = start[c0]
+            s1 = start[c0 + 1]
+            for i in range(s0, s1):
+                for t in range(k):
+                    bd[t] = thr0
+                    bi[t] = -1
+                xi, yi, zi = xs[i], ys[i], zs[i]
+                ex0 = xi - ci * cell
+                ex1 = (ci + 1) * cell - xi
+                ey0 = yi - cj * cell
+                ey1 = (cj + 1) * cell - yi
+                r = 0
+                nring = 1
+                ring[0] = c0
+                while True:
+                    for q in range(nring):
+                        c = ring[q]
+                        gx = max(max(box[c, 0] - xi, xi - box[c, 1]), 0.0)
+                        gy = max(max(box[c, 2] - yi, yi - box[c, 3]), 0.0)
+                        g2 = gx * gx + gy * gy
+                        gz = max(max(box[c, 4] - zi, zi - box[c, 5]), 0.0)
+                        if g2 + gz * gz >= bd[k - 1]:
+                            continue
+                        a0 = start[c]
+                        a1 = start[c + 1]
+                        m = _lower_bound(zs, a0, a1, zi)
+                        _scan_slab(xs, ys, zs, i, xi, yi, zi, g2, m, a1, 1, k, bd, bi)  # upwards from zi
+                        _scan_slab(xs, ys, zs, i, xi, yi, zi, g2, m - 1, a0 - 1, -1, k, bd, bi)  # downwards
+                    reach = _unvisited_reach(r, ci, cj, ncx, ncy, cell, ex0, ex1, ey0, ey1) - _SLACK
+                    if reach == np.inf or r >= maxring or (reach > 0.0 and reach * reach >= bd[k - 1]):
+                        break
+                    r += 1
+                    nring = _ring_cells(ring, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1)
+                o = order[i]
+                for t in range(k):
+                    vals[t] = math.sqrt(bd[t]) if bd[t] <= b2 else np.inf
+                if full:
+                    for t in range(k):
+                        out_d[o, t] = vals[t]
+                        out_i[o, t] = order[bi[t]] if bd[t] <= b2 else -1
+                else:
+                    if jcol >= 0:
+                        out_j[o] = vals[jcol]
+                    for t in range(nmean):
+                        vals[t] = min(vals[t], cap)
+                    out_mean[o] = _mean_as_numpy(vals, nmean)
+
+
+def _knn_run(x, y, z, k: int, bound: float, use_z: bool, full: bool, nmean: int = 0, cap: float = 0.0,
+             jcol: int = -1):
+    """Grid, sort and search for :func:`knn` and the SOR (1 <= ``k`` <= n − 1)."""
+    n = len(x)
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    x0, y0 = float(x.min()), float(y.min())
+    w = max(float(x.max()) - x0, 1e-6)
+    h = max(float(y.max()) - y0, 1e-6)
+    # cells of ~2.5 k points: the z slab keeps the search 3-D, and fewer, fuller cells
+    # cost less per point than many nearly empty ones (the result does not depend on it)
+    cell = max(math.sqrt(w * h * 2.5 * k / n), 1e-3)
+    ncx, ncy = int(w / cell) + 1, int(h / cell) + 1
+    # the same local coordinates as ever: distances are bit-for-bit those of x - x.min()
+    px, py = x - x0, y - y0
+    pz = np.asarray(z, np.float64) if use_z else np.zeros(n)
+    order, start, xs, ys, zs, box = _grid_sort(px, py, pz, cell, ncx, ncy)
+    out_mean = np.empty(0 if full else n)
+    out_j = np.empty(n if (jcol >= 0 and not full) else 0)
+    if not full and k <= 8:
+        _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, int(k), float(bound), int(nmean), float(cap),
+                     int(jcol), out_mean, out_j)
+        return None, None, out_mean, out_j
+    out_d = np.empty((n if full else 0, k))
+    out_i = np.empty((n if full else 0, k), np.int64)
+    _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, int(k), float(bound), bool(full), out_d, out_i,
+                int(nmean), float(cap), int(jcol), out_mean, out_j)
+    return out_d, out_i, out_mean, out_j
+
+
+def knn(x, y, z, k: int, bound: float, use_z: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Exact k nearest other points (3-D, or horizontal when ``use_z`` is false) within
+    ``bound`` m: (distances, indices), ascending, inf / −1 where there are fewer.
+
+    A grid search in numba (points sorted by cell and by z within a cell; cells pruned
+    by their points' bounding boxes and scanned only in the z slab that can still hold
+    a neighbour), several times faster than a k-d tree for airborne point clouds. The
+    distances do not depend on the cell size; among equally distant neighbours, which
+    index comes first is unspecified.
+    """
+    n = len(x)
+    k = int(max(1, min(k, n - 1))) if n > 1 else 1
+    if n < 2:
+        return np.full((n, k), np.inf), np.full((n, k), -1, np.int64)
+    out_d, out_i, _, _ = _knn_run(x, y, z, k, bound, use_z, True)
+    return out_d, out_i
+
+
+def _knn_mean(x, y, z, k: int, bound: float, nmean: int, cap: float, jcol: int = -1):
+    """What the SOR needs of the ``k`` nearest neighbours (3-D, within ``bound``; 1 <= k <=
+    n − 1), without (n, k) arrays: per point, bit-for-bit
+    ``np.minimum(d[:, :nmean], cap).mean(axis=1)`` and, when ``jcol`` >= 0, ``d[:, jcol]``,
+    where ``d`` is :func:`knn`'s distances (``cap`` <= ``bound``, ``nmean`` <= ``k``)."""
+    _, _, mean, dj = _knn_run(x, y, z, k, bound, True, False, nmean, cap, jcol)
+    return mean, dj
+
+
+knn_mean = _knn_mean
