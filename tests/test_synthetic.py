@@ -469,3 +469,17 @@ def test_voids_have_no_returns():
     frac = r["void"].mean()
     assert frac > 0.005
     assert abs(len(p["x"][p["return_number"] == 1]) / (s.area * 8.0) - (1 - frac)) < 0.01
+
+
+def test_write_tiles_keeps_points_rounded_onto_the_scene_edge_inside_it(tmp_path, flat, flat_pts):
+    """A point sampled within 0.5 mm of the scene's east or north edge would round onto it, and a
+    data extent is closed: it would add a row or a column of tiles to every job over the scene."""
+    x0, y0, x1, y1 = flat.bounds
+    p = {k: v[:3].copy() for k, v in flat_pts.items()}
+    p["x"][:] = [x1 - 0.0002, x0 + 10.0, x1 - 0.0007]
+    p["y"][:] = [y0 + 10.0, y1 - 0.0004, y1 - 0.0002]
+    (path,) = write_tiles(flat, p, tmp_path, tile=x1 - x0)
+    las = laspy.read(str(path))
+    assert list(las.x) == pytest.approx([x1 - 0.001, x0 + 10.0, x1 - 0.001], abs=1e-9)
+    assert list(las.y) == pytest.approx([y0 + 10.0, y1 - 0.001, y1 - 0.001], abs=1e-9)
+    assert tuple(las.header.maxs[:2]) == pytest.approx((x1 - 0.001, y1 - 0.001), abs=1e-9)

@@ -114,7 +114,7 @@ def morphology_layers(chunk: PointChunk, layers: dict[str, np.ndarray], ctx) -> 
 
     p = ctx.morphology_params
     win = ctx.window
-    bm = min(win.b, buffer_cells_needed(p))
+    bm = min(win.b, buffer_cells_needed(p, win.cell))
     sub_win = raster.RasterWindow(win.tile, win.cell, bm * win.cell)
     reach = bm * win.cell + p.classify_radius()
     x0, y0, x1, y1 = chunk.local_tile_bounds
@@ -129,8 +129,8 @@ def morphology_layers(chunk: PointChunk, layers: dict[str, np.ndarray], ctx) -> 
     hag = z_above(win, layers["dtm"], sub)
     cls = classify_objects(sub, hag, p)
     chunk.classification[idx] = cls  # written back: the chunk now carries object classes
-    bh_s, vh_s = object_rasters(sub_win, sub.x, sub.y, hag, cls, p, sub.return_number)
-    morph = tile_morphology(bh_s, vh_s, win.cell, p, bm)
+    bh_s, vh_s, off_s = object_rasters(sub_win, sub.x, sub.y, hag, cls, p, sub.return_number, with_offset=True)
+    morph = tile_morphology(bh_s, vh_s, win.cell, p, bm, wall_offset=off_s)
     out = {f"morph:{k}": v.astype(np.float32) for k, v in morph.items() if k in MORPH_LAYERS}
     # a morphology cell with no surface data at all is unknown, not open ground
     empty = _cells_without_data(layers["dsm"][win.tile_slice], int(round(p.cell / win.cell)))
