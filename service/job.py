@@ -246,6 +246,10 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
                            exclude=misplaced)
         if geom is not None:
             plan.keep_meeting(geom)
+        # a stage that needs every point of its chunk at once (morphology) keeps its chunks whole
+        from pointmill.workers.stages import splittable
+
+        plan.configure_split(spec.chunk_points if splittable(spec.stages) else 0, split_quantum(spec))
         if plan.total == 0 and spec.mode in ("full", "replace", "resume"):
             raise SpecError([("area", f"the area {list(map(float, bbox))} holds no usable file of the catalogue "
                                       f"{spec.catalog}")])
@@ -311,6 +315,10 @@ def prepare_job(spec: JobSpec, *, create_output: bool = True, only_tiles: set[tu
         "quarantined_files": quarantined,
         "max_points_per_chunk": {"estimate": round(points), "chunk": where},
     }
+    splits = plan.splits()
+    if len(splits) and splits.max() > 1:
+        extras["sub_windows"] = {"chunks_split": int((splits > 1).sum()), "max_split": int(splits.max()),
+                                 "chunk_points": spec.chunk_points}
     if incremental is not None:
         extras["incremental"] = incremental
     for w in warnings:
@@ -371,6 +379,14 @@ def _transforms_by_name(transforms: dict) -> dict:
         out[name] = {"description": tp.description, "accuracy_m": tp.accuracy, "noop": tp.noop,
                      "vertical": tp.vertical, "pipeline": tp.pipeline, "warnings": list(tp.warnings)}
     return out
+
+
+def split_quantum(spec: JobSpec) -> float:
+    """The least length that every cell a stage of ``spec`` bins on divides (m): a sub-window's
+    side is a whole multiple of it (:func:`workers.stages.split_quantum`)."""
+    from pointmill.workers.stages import split_quantum as _quantum
+
+    return _quantum(spec.stages, spec.cell)
 
 
 def job_context(spec: JobSpec, layout: MosaicLayout, *, crs_wkt: str = "", transforms: tuple = (),

@@ -129,7 +129,8 @@ def test_all_chunks_written_and_recorded(client, tmp_path):
     assert rep.state is JobState.SUCCEEDED_WITH_WARNINGS
     assert rep.error.startswith("every tile was written, but 1 input file(s) lost points, e.g. /data/x.laz")
     assert rep.lost_files == [{"path": "/data/x.laz", "stage": "read", "kind": "skipped", "points": 0,
-                               "reason": "left out of the chunk: no CRS", "chunks": 1, "first_chunk": tasks[4].key}]
+                               "reason": "left out of the chunk: no CRS", "chunks": 1, "first_chunk": tasks[4].key,
+                               "tiles": [tasks[4].key]}]
     assert (rep.total, rep.done, rep.failed, rep.skipped, rep.points) == (12, 12, 0, 0, 192)
     for t in tasks:
         assert np.all(np.load(tmp_path / f"{t.key}.npy") == t.value)
@@ -142,6 +143,8 @@ def test_all_chunks_written_and_recorded(client, tmp_path):
     assert sum(rep.workers.values()) == 12
     assert rep.warnings == [{"chunk": tasks[3].key, "message": "few ground points"}]
     assert rep.skipped_files == [{"chunk": tasks[4].key, "path": "/data/x.laz", "reason": "no CRS"}]
+    peaks = rep.extras.pop("worker_peak_mb")  # each worker's peak memory, from its chunks' outcomes
+    assert set(peaks) == set(rep.workers) and all(50 < v < 100_000 for v in peaks.values())
     assert rep.extras == {"transform_ops": ["noop"]}
     d = rep.to_dict()
     assert d["state"] == "succeeded_with_warnings" and type(rep).from_dict(d) == rep

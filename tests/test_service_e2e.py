@@ -289,20 +289,22 @@ def test_partial_failure_names_the_file(scene, server):
 
     job = server.client.submit(spec)
     st = job.wait(poll=0.2, timeout=240)
-    assert st.state == "partial", st.data
+    # one bad file never costs good tiles (issue #13.2): quarantined when first read, left out of
+    # every chunk that needed it, named in lost_files with those tiles; nothing failed
+    assert st.state == "succeeded_with_warnings", st.data
     rep = job.report()
-    assert {f["key"] for f in rep["failures"]} == hit
-    for f in rep["failures"]:
-        assert f["file"] == str(bad) and "UnreadableFileError" in f["error"] and bad.name in f["error"]
-        assert f["attempts"] == 1  # a corrupt file is not retried
-    assert rep["done"] == 36 - len(hit)
+    assert rep["failures"] == [] and rep["done"] + rep["empty"] == 36
+    (lost,) = rep["lost_files"]
+    assert lost["path"] == str(bad) and lost["stage"] == "read" and bad.name in lost["reason"]
+    assert set(lost["tiles"]) == hit
     got = mosaic(work / "partial.zarr")
     layout = _layout_tiles(work / "partial.zarr")
-    for key in {c["key"] for c in job.chunks("done")}:
+    for key in {c["key"] for c in job.chunks("done")} - hit:  # the tiles that never needed it: exact
         for k in LAYERS:
             np.testing.assert_array_equal(tile_of(layout, key, got[k]), tile_of(layout, key, ref[k]))
-    for key in hit:  # the failed tiles stay NaN
-        assert np.isnan(tile_of(layout, key, got["dtm"])).all()
+    # the tiles that needed it lack its points
+    assert any(not np.array_equal(tile_of(layout, key, got["dsm"]), tile_of(layout, key, ref["dsm"]),
+                                  equal_nan=True) for key in hit)
 
 
 def _ledger(store: Path, job_id: str) -> dict[str, tuple[str, int]]:

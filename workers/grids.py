@@ -107,6 +107,24 @@ def _flat_index(x, y, ox, oy, c0, r0, cell, h, w):
     return out
 
 
+@numba.njit(cache=True, nogil=True)
+def _extreme_per_cell(x, y, z, ox, oy, c0, r0, cell, h, w, sign, out):
+    """out[cell] = max (sign 1) or min (sign −1) of z over the points in it, binned as
+    :meth:`RasterWindow.cell_index` bins (NaN propagates, as with ``np.maximum.at``)."""
+    for i in range(x.shape[0]):
+        c = np.int64(math.floor((x[i] + ox) / cell)) - c0
+        r = r0 - np.int64(math.floor((y[i] + oy) / cell))
+        if not (0 <= r < h and 0 <= c < w):
+            continue
+        k = r * w + c
+        o = out[k]
+        v = z[i]
+        if o != o:
+            continue
+        if v != v or sign * v > sign * o:
+            out[k] = v
+
+
 @dataclass
 class CellGrid:
     """Point → cell binning of a point set at ``cell`` metres, globally aligned.
@@ -147,19 +165,13 @@ class CellGrid:
     def reduce_min(self, z: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         """Lowest z per cell (NaN where the cell holds no point, or no point of ``mask``)."""
         out = np.full(self.nrows * self.ncols, np.inf)
-        if mask is None:
-            np.minimum.at(out, self.flat, z)
-        else:
-            np.minimum.at(out, self.flat[mask], z[mask])
+        _scatter_extreme(self.flat, np.asarray(z, np.float64), _mask_or_all(mask, len(self.flat)), -1.0, out)
         out[np.isinf(out)] = np.nan
         return out.reshape(self.shape)
 
     def reduce_max(self, z: np.ndarray, mask: np.ndarray | None = None) -> np.ndarray:
         out = np.full(self.nrows * self.ncols, -np.inf)
-        if mask is None:
-            np.maximum.at(out, self.flat, z)
-        else:
-            np.maximum.at(out, self.flat[mask], z[mask])
+        _scatter_extreme(self.flat, np.asarray(z, np.float64), _mask_or_all(mask, len(self.flat)), 1.0, out)
         out[np.isinf(out)] = np.nan
         return out.reshape(self.shape)
 
@@ -177,6 +189,25 @@ class CellGrid:
         remaining weights renormalised (NaN only if all four are NaN)."""
         return _sample(grid, x, y, 1.0, self.origin[0], float(self.col0), 1.0, self.origin[1], float(self.row0),
                        self.cell, True)
+
+
+def _mask_or_all(mask, n: int) -> np.ndarray:
+    return np.ones(n, np.bool_) if mask is None else np.asarray(mask, np.bool_)
+
+
+@numba.njit(cache=True, nogil=True)
+def _scatter_extreme(flat, z, mask, sign, out):
+    """``np.maximum.at(out, flat[mask], z[mask])`` (sign 1) or ``np.minimum.at`` (sign −1), NaN propagating."""
+    for i in range(flat.shape[0]):
+        if not mask[i]:
+            continue
+        k = flat[i]
+        o = out[k]
+        v = z[i]
+        if o != o:
+            continue
+        if v != v or sign * v > sign * o:
+            out[k] = v
 
 
 @numba.njit(cache=True, nogil=True)

@@ -26,6 +26,7 @@ class GroundStage(Stage):
     description: ClassVar[str] = ("ground classification: smrf (the default), pmf, csf, ptin or the files' own "
                                   "class 2 (existing), each with validated parameters and presets")
     reads: ClassVar[tuple[str, ...]] = ("noise",)
+    split_mode: ClassVar[str] = "points"
 
     method: str = Field("smrf", description="the ground filter: smrf | pmf | csf | ptin | existing")
     preset: str | None = Field(None, description="parameters for a landscape: urban | rural | forest | steep")
@@ -72,6 +73,15 @@ class GroundStage(Stage):
 
     def neighbourhood(self, cell: float | None = None) -> float:
         return self.params.neighbourhood()
+
+    def binning_cells(self) -> tuple[float, ...]:
+        """The method's working cells (``cell``, ``cloth_resolution``, ``seed_cell``: those it has)."""
+        out = []
+        for name in ("cell", "cloth_resolution", "seed_cell"):
+            v = getattr(self.params, name, None)
+            if isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0:
+                out.append(float(v))
+        return tuple(out)
 
     def canonical(self) -> dict[str, Any]:
         d = self.model_dump(mode="json")

@@ -49,6 +49,9 @@ class MorphologyStage(Stage, MorphologyParams):
     def mosaic_attrs(self, layout) -> dict:
         return self._arrays(layout)[2]
 
+    def binning_cells(self) -> tuple[float, ...]:
+        return (float(self.cell),)
+
     def check_grid(self, tile: float, cell: float) -> None:
         MorphologyParams.check_grid(self, tile, cell)
 

@@ -50,6 +50,26 @@ def stage_windows(stages: Sequence[Stage], cell: float, buffer: float) -> list[t
     return list(zip(finals, margins))
 
 
+def splittable(stages: Sequence[Stage]) -> bool:
+    """Whether a chunk of a job with these stages can be processed in sub-windows: every stage
+    runs per sub-window ("points") or once from their highest returns and ground ("rasters"),
+    the point stages first (:attr:`Stage.split_mode`)."""
+    modes = [s.split_mode for s in stages]
+    if any(m not in ("points", "rasters") for m in modes):
+        return False
+    return "points" not in modes[modes.index("rasters"):] if "rasters" in modes else True
+
+
+def split_quantum(stages: Sequence[Stage], cell: float) -> float:
+    """The least length that every cell a stage bins on divides (in metres, to the micrometre): a
+    sub-window's side must be a whole multiple of it, as a tile's is, so that its rasters line up
+    with the global grid."""
+    q = 1
+    for c in [cell, *(c for s in stages for c in s.binning_cells())]:
+        q = math.lcm(q, max(1, int(round(c * 1e6))))
+    return q / 1e6
+
+
 def order_problems(stages: Sequence[Stage]) -> list[str]:
     """Why ``stages`` cannot run in this order (a type twice, a required stage missing before), or []."""
     out = []
