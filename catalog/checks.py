@@ -157,7 +157,7 @@ def check_laz_chunk_table(path, header, size: int | None = None) -> None:
         ok = cs > 0 and cs * (len(entries) - 1) < n_points <= held
     if not ok:
         raise UnreadableFileError(path, f"the header claims {n_points:,} points but the LAZ chunk table holds "
-                                        f"{'' if variable else 'at most '}{held:,} ({len(entries)} chunks): "
+                                        f"{'' if variable else 'at most '}{held:,} ({len(entries)} chunk{'s' * (len(entries) != 1)}): "
                                         f"truncated, or a wrong point count")
 
 

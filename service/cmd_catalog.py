@@ -109,7 +109,7 @@ def cmd_info(args) -> int:
     with Catalog(args.db, readonly=True) as cat:
         s = cat.summary()
         by = s["by_status"]
-        print(f"catalogue {args.db}: {s['files']} usable files, {s['points']:,} points, {s['bytes'] / 1e6:.1f} MB"
+        print(f"catalogue {args.db}: {s['files']} usable file{'s' * (s['files'] != 1)}, {s['points']:,} points, {s['bytes'] / 1e6:.1f} MB"
               + "".join(f"; {by[k]} {k}" for k in ("quarantined", "removed") if by.get(k)))
         for line in crs_summary(list(cat.files("ok"))):
             print(line)
