@@ -596,6 +596,7 @@ class _SchedulerWatch:
         self.clock = clock
         self.since: float | None = None
         self.lost = False
+        self.address = self._address()  # known now: a closed client has forgotten it
 
     @property
     def disconnected(self) -> bool:
@@ -610,11 +611,11 @@ class _SchedulerWatch:
         now = self.clock()
         if self.since is None:
             self.since = now
-            log.warning("lost the Dask scheduler %s (client %s); waiting up to %.0f s", self._address(), status,
+            log.warning("lost the Dask scheduler %s (client %s); waiting up to %.0f s", self.address, status,
                         self.grace)
         if status in ("closing", "closed") or now - self.since >= self.grace:
             self.lost = True
-            return (f"lost the Dask scheduler {self._address()}: the client is {status} after "
+            return (f"lost the Dask scheduler {self.address}: the client is {status} after "
                     f"{now - self.since:.0f} s without it; chunks in flight were not recorded as done and are "
                     f"computed when the job is resumed (mode = 'resume')")
         return None
@@ -622,8 +623,8 @@ class _SchedulerWatch:
     def _address(self) -> str:
         try:
             return str(self.client.scheduler.address)
-        except Exception:  # noqa: BLE001
-            return "?"
+        except Exception:  # noqa: BLE001 - a test double, or a client already closed
+            return "(unknown address)"
 
 
 def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, ledger: Ledger | None = None,
