@@ -12,7 +12,24 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["knn", "knn_mean"]
+__all__ = ["knn", "knn_mean", "TIE"]
+
+
+# m²: squared distances this close are a tie (broken by position). Local coordinates differ
+# between chunks by their origin, and so do the last bits of a distance: an exact tie on a
+# survey's centimetre grid must not be decided by rounding
+TIE = 1e-9
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _before(x, y, z, a, b):
+    """Point a comes before point b in (x, y, z) order: ties in distance are broken by
+    position, not by the order points happen to come in."""
+    if x[a] != x[b]:
+        return x[a] < x[b]
+    if y[a] != y[b]:
+        return y[a] < y[b]
+    return z[a] < z[b]
 
 
 @numba.njit(cache=True, nogil=True)

@@ -68,7 +68,7 @@ def morphology_arrays(layout: MosaicLayout, params):
     The coarse layers live on their own grid (the mosaic's ``morphology`` group, dims
     (direction,) y, x), the base-grid masks beside the DSM.
     """
-    from .morphology import attributes, directions
+    from .morphology.params import attributes, directions
 
     params.check_grid(layout.grid.tile, layout.grid.cell)
     n = layout.grid.cells_per_tile
@@ -109,8 +109,10 @@ def morphology_layers(chunk: PointChunk, layers: dict[str, np.ndarray], ctx) -> 
     around it. The classes of points further out are left as they are (they belong to
     other tiles), and the buffered base-grid rasters are NaN / 255 there.
     """
-    from .buildings import classify_objects, object_rasters
-    from .morphology import buffer_cells_needed, tile_morphology
+    from .buildings.classify import classify_objects
+    from .buildings.rasters import object_rasters
+    from .morphology.params import buffer_cells_needed
+    from .morphology.tile import tile_morphology
 
     p = ctx.morphology_params
     win = ctx.window
@@ -164,7 +166,7 @@ def z_above(win, dtm: np.ndarray, chunk: PointChunk) -> np.ndarray:
 
 
 def empty_morphology_layers(ctx) -> dict[str, np.ndarray]:
-    from .morphology import directions
+    from .morphology.params import directions
 
     p = ctx.morphology_params
     m = int(round(ctx.layout.grid.tile / p.cell))

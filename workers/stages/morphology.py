@@ -10,7 +10,7 @@ from typing import ClassVar
 
 from .base import Grid, Layer, Stage
 from .registry import register
-from pointmill.workers.morphology import MorphologyParams
+from pointmill.workers.morphology.params import MorphologyParams
 
 
 @register
