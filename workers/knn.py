@@ -1,4 +1,4 @@
-"""Exact k nearest neighbours of airborne point clouds: a numba grid search (the noise tests'; buildings still has its own, to move here).
+"""Exact k nearest neighbours of airborne point clouds: a numba grid search (the noise tests and the building features).
 
 Points are sorted by cell and by z within a cell; cells are pruned by their points' bounding
 boxes and scanned only in the z slab that can still hold a neighbour, ring by ring until the
@@ -12,7 +12,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["knn", "knn_mean", "TIE"]
+__all__ = ["knn", "knn_mean", "knn_within", "Neighbours", "TIE"]
 
 
 # m²: squared distances this close are a tie (broken by position). Local coordinates differ
@@ -481,3 +481,143 @@ def _knn_mean(x, y, z, k: int, bound: float, nmean: int, cap: float, jcol: int =
 
 
 knn_mean = _knn_mean
+
+
+# ----------------------------------------------------------------------------- ranked, for subsets
+# m²: slack of the ranked search's pruning, whose bounds come from the shifted grid coordinates
+# (a few 1e-13 m off the coordinates the distances are computed from)
+_PRUNE = 1e-7
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _rank_insert(ox, oy, oz, i, j, r2, tie, k, m, bd, bj):
+    """Insert point j into i's sorted (bd, bj) (m of k held) if within r2 and before the
+    k-th in (squared distance, position) order, distances within ``tie`` being equal; the new m."""
+    dx = ox[j] - ox[i]
+    dy = oy[j] - oy[i]
+    dz = oz[j] - oz[i]
+    d2 = dx * dx + dy * dy + dz * dz
+    if d2 > r2:
+        return m
+    if m == k and (d2 > bd[k - 1] + tie or (abs(d2 - bd[k - 1]) <= tie and not _before(ox, oy, oz, j, bj[k - 1]))):
+        return m
+    p = m if m < k else k - 1
+    while p > 0 and (bd[p - 1] > d2 + tie or (abs(bd[p - 1] - d2) <= tie and _before(ox, oy, oz, j, bj[p - 1]))):
+        bd[p] = bd[p - 1]
+        bj[p] = bj[p - 1]
+        p -= 1
+    bd[p] = d2
+    bj[p] = j
+    return m + 1 if m < k else m
+
+
+@numba.njit(cache=True, nogil=True)
+def _ranked_kernel(xs, ys, zs, ox, oy, order, start, box, ncx, ncy, cell, k, qpos, qrow, radii, tie, out_i, out_n):
+    """For each query point (sorted position ``qpos[q]``, radius ``radii[q]``): its k nearest
+    points, itself included, within the radius, in (squared distance, position) order, into row
+    ``qrow[q]`` of ``out_i`` (original indices, −1 beyond ``out_n``). Pruned and scanned like
+    :func:`_knn_kernel` (a cell is scanned once, in the z slab its distance leaves), with
+    bounds loosened by ``tie`` (a point that far beyond the k-th may still come first by
+    position) and :data:`_PRUNE`."""
+    bd = np.empty(k)
+    bj = np.empty(k, np.int64)
+    rmax = 0.0
+    for q in range(qpos.shape[0]):
+        rmax = max(rmax, radii[q])
+    ring = np.empty(8 * (int(math.ceil((rmax + _SLACK) / cell)) + 1) + 8, np.int64)
+    for q in range(qpos.shape[0]):
+        i = qpos[q]
+        radius = radii[q]
+        r2 = radius * radius
+        maxring = int(math.ceil((radius + _SLACK) / cell)) + 1
+        xi, yi, zi = xs[i], ys[i], zs[i]
+        ci = min(int(xi / cell), ncx - 1)
+        cj = min(int(yi / cell), ncy - 1)
+        ex0 = xi - ci * cell
+        ex1 = (ci + 1) * cell - xi
+        ey0 = yi - cj * cell
+        ey1 = (cj + 1) * cell - yi
+        m = 0
+        r = 0
+        nring = 1
+        ring[0] = cj * ncx + ci
+        while True:
+            for t in range(nring):
+                c = ring[t]
+                gx = max(max(box[c, 0] - xi, xi - box[c, 1]), 0.0)
+                gy = max(max(box[c, 2] - yi, yi - box[c, 3]), 0.0)
+                g2 = gx * gx + gy * gy
+                gz = max(max(box[c, 4] - zi, zi - box[c, 5]), 0.0)
+                if g2 + gz * gz > (r2 if m < k else bd[k - 1] + tie) + _PRUNE:
+                    continue
+                a0 = start[c]
+                a1 = start[c + 1]
+                rb = math.sqrt(max((r2 if m < k else bd[k - 1] + tie) + _PRUNE - g2, 0.0))
+                j = _lower_bound(zs, a0, a1, zi - rb)
+                zhi = zi + rb
+                while j < a1 and zs[j] <= zhi:
+                    m = _rank_insert(ox, oy, zs, i, j, r2, tie, k, m, bd, bj)
+                    j += 1
+            reach = _unvisited_reach(r, ci, cj, ncx, ncy, cell, ex0, ex1, ey0, ey1) - _SLACK
+            lim = (r2 if m < k else bd[k - 1] + tie) + _PRUNE
+            if reach == np.inf or r >= maxring or (reach > 0.0 and reach * reach > lim):
+                break
+            r += 1
+            nring = _ring_cells(ring, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1)
+        o = qrow[q]
+        out_n[o] = m
+        for t in range(k):
+            out_i[o, t] = order[bj[t]] if t < m else -1
+
+
+class Neighbours:
+    """The search grid of one point set, for the k nearest neighbours of subsets of its points.
+
+    Unlike :func:`knn`, a point is its own nearest neighbour, the radius may differ per
+    query, and neighbours are ranked by (squared distance, position): distances within
+    ``tie`` m² are equal and the point first in (x, y, z) order comes first, so that the
+    neighbours do not depend on the order of the points nor on the last bits of their
+    local coordinates. Distances are computed from the coordinates as given.
+    """
+
+    def __init__(self, x, y, z, k: int, tie: float = TIE, cell: float | None = None):
+        self.x = np.ascontiguousarray(x, np.float64)
+        self.y = np.ascontiguousarray(y, np.float64)
+        self.z = np.ascontiguousarray(z, np.float64)
+        self.k, self.tie = int(k), float(tie)
+        n = len(self.x)
+        if n == 0:
+            return
+        x0, y0 = float(self.x.min()), float(self.y.min())
+        w = max(float(self.x.max()) - x0, 1e-6)
+        h = max(float(self.y.max()) - y0, 1e-6)
+        # as knn's by default; the result does not depend on it
+        self.cell = float(cell) if cell else max(math.sqrt(w * h * 2.5 * self.k / n), 1e-3)
+        self.ncx, self.ncy = int(w / self.cell) + 1, int(h / self.cell) + 1
+        self.order, self.start, self.xs, self.ys, self.zs, self.box = _grid_sort(
+            self.x - x0, self.y - y0, self.z, self.cell, self.ncx, self.ncy)
+        self.pos = np.empty(n, np.int64)
+        self.pos[self.order] = np.arange(n)
+        self.ox, self.oy = self.x[self.order], self.y[self.order]
+
+    def within(self, query, radius) -> tuple[np.ndarray, np.ndarray]:
+        """(indices (nq, k), −1 beyond the count; count (nq,)) of the points ``query``
+        (indices), within ``radius`` m (one value, or one per query), 3-D."""
+        query = np.asarray(query, np.int64)
+        nq, k = len(query), self.k
+        out_i = np.full((nq, k), -1, np.int64)
+        out_n = np.zeros(nq, np.int64)
+        if nq == 0 or len(self.x) == 0:
+            return out_i, out_n
+        radii = np.broadcast_to(np.asarray(radius, np.float64), (nq,))
+        qpos = self.pos[query]
+        qrow = np.argsort(qpos, kind="stable")  # queries in grid order: neighbouring queries share cells in cache
+        _ranked_kernel(self.xs, self.ys, self.zs, self.ox, self.oy, self.order, self.start, self.box, self.ncx,
+                       self.ncy, self.cell, k, qpos[qrow], qrow, np.ascontiguousarray(radii[qrow]), self.tie, out_i,
+                       out_n)
+        return out_i, out_n
+
+
+def knn_within(x, y, z, query, k: int, radius, tie: float = TIE) -> tuple[np.ndarray, np.ndarray]:
+    """:meth:`Neighbours.within` of a point set, built once."""
+    return Neighbours(x, y, z, k, tie).within(query, radius)

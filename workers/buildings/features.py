@@ -6,8 +6,7 @@ import math
 import numba
 import numpy as np
 
-from ..knn import TIE as _TIE
-from ..knn import _before
+from ..knn import Neighbours
 
 __all__ = ["point_features"]
 
@@ -15,6 +14,7 @@ _PLANE_TOL = 0.1  # m: neighbours this close to the fitted plane are inliers
 _MIN_INLIERS = 0.9
 _MAX_CURVATURE = 0.02
 _REFITS = 2  # refits of a feature plane on its inliers
+_BLOCK = 1 << 16  # queries per neighbour search
 
 
 # ----------------------------------------------------------------------------- features
@@ -62,83 +62,14 @@ def _sym3_eig(a00, a01, a02, a11, a12, a22):
 
 
 @numba.njit(cache=True, nogil=True)
-def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, ncy, cell, k, radii, tol, out):
-    """Covariance features of the k nearest neighbours (within ``radius``) of every point.
-
-    Points are sorted by grid cell (``cstart``/``ccount`` per cell, cell of each point in
-    ``cx``, ``cy``; cell (cx, cy) spans x in [(gx0 + cx)·cell, (gx0 + cx + 1)·cell)) and
-    by z within a cell; rings of cells are searched until the k-th
-    distance is certain, each cell only in the z slab that can still hold a neighbour.
-    Features are computed for the points whose ``dest`` is not negative, within
-    ``radii[dest]``, and written to row ``dest`` of ``out``; its columns: count, λ1, λ2, λ3,
-    normal z, inlier share, multi-return share. The plane is refitted twice on the
-    neighbours within 2·``tol`` of it, so that a point near a ridge gets its roof face's
-    plane rather than the compromise across both faces."""
-    n = x.shape[0]
-    bd = np.empty(k)
-    bj = np.empty(k, np.int64)
-    for i in range(n):
-        o = dest[i]
-        if o < 0:
-            continue
-        radius = radii[o]
-        r2max = radius * radius
-        maxring = int(math.ceil(radius / cell))
-        m = 0
-        ring = 0
-        while True:
-            for gy in range(cy[i] - ring, cy[i] + ring + 1):
-                if gy < 0 or gy >= ncy:
-                    continue
-                edge_y = gy == cy[i] - ring or gy == cy[i] + ring
-                for gx in range(cx[i] - ring, cx[i] + ring + 1):
-                    if gx < 0 or gx >= ncx:
-                        continue
-                    if not edge_y and gx != cx[i] - ring and gx != cx[i] + ring:
-                        continue  # inner cells were searched in earlier rings
-                    c = gy * ncx + gx
-                    # cells are sorted by z: only the slab within the current bound
-                    rb = math.sqrt(bd[k - 1]) if m == k else radius
-                    lo_ = cstart[c]
-                    hi_ = cstart[c] + ccount[c]
-                    zlo = z[i] - rb
-                    while lo_ < hi_:
-                        mid = (lo_ + hi_) // 2
-                        if z[mid] < zlo:
-                            lo_ = mid + 1
-                        else:
-                            hi_ = mid
-                    zhi = z[i] + rb
-                    for j in range(lo_, cstart[c] + ccount[c]):
-                        if z[j] > zhi:
-                            break
-                        dx = x[j] - x[i]
-                        dy = y[j] - y[i]
-                        dz = z[j] - z[i]
-                        d2 = dx * dx + dy * dy + dz * dz
-                        if d2 > r2max:
-                            continue
-                        if m == k and (d2 > bd[k - 1] + _TIE or (abs(d2 - bd[k - 1]) <= _TIE
-                                                                  and not _before(x, y, z, j, bj[k - 1]))):
-                            continue
-                        # insert, keeping (d2, position) sorted
-                        p = m if m < k else k - 1
-                        while p > 0 and (bd[p - 1] > d2 + _TIE or (abs(bd[p - 1] - d2) <= _TIE
-                                                                    and _before(x, y, z, j, bj[p - 1]))):
-                            if p < k:
-                                bd[p] = bd[p - 1]
-                                bj[p] = bj[p - 1]
-                            p -= 1
-                        bd[p] = d2
-                        bj[p] = j
-                        if m < k:
-                            m += 1
-            # every point closer than the block's nearest side has been seen
-            done_r = min(x[i] - (gx0 + cx[i] - ring) * cell, (gx0 + cx[i] + ring + 1) * cell - x[i],
-                         y[i] - (gy0 + cy[i] - ring) * cell, (gy0 + cy[i] + ring + 1) * cell - y[i])
-            if ring >= maxring or (m == k and bd[k - 1] <= done_r * done_r):
-                break
-            ring += 1
+def _covariance_features(x, y, z, multi, nbr, count, tol, out):
+    """Covariance features of each query's neighbours (row o of ``nbr``, ``count[o]`` of them,
+    in rank order) into row o of ``out``; its columns: count, λ1, λ2, λ3, normal z, inlier
+    share, multi-return share, curvature. The plane is refitted twice on the neighbours
+    within 2·``tol`` of it, so that a point near a ridge gets its roof face's plane rather
+    than the compromise across both faces."""
+    for o in range(nbr.shape[0]):
+        m = count[o]
         out[o, 0] = m
         if m < 3:
             for t in range(1, 8):
@@ -148,7 +79,7 @@ def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, n
         my = 0.0
         mz = 0.0
         for t in range(m):
-            j = bj[t]
+            j = nbr[o, t]
             mx += x[j]
             my += y[j]
             mz += z[j]
@@ -158,7 +89,7 @@ def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, n
         a00 = a01 = a02 = a11 = a12 = a22 = 0.0
         mu = 0.0
         for t in range(m):
-            j = bj[t]
+            j = nbr[o, t]
             dx = x[j] - mx
             dy = y[j] - my
             dz = z[j] - mz
@@ -183,7 +114,7 @@ def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, n
             py = 0.0
             pz = 0.0
             for t in range(m):
-                j = bj[t]
+                j = nbr[o, t]
                 if abs((x[j] - mx) * nx + (y[j] - my) * ny + (z[j] - mz) * nz) < 2.0 * tol:
                     c += 1
                     px += x[j]
@@ -196,7 +127,7 @@ def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, n
             pz /= c
             b00 = b01 = b02 = b11 = b12 = b22 = 0.0
             for t in range(m):
-                j = bj[t]
+                j = nbr[o, t]
                 if abs((x[j] - mx) * nx + (y[j] - my) * ny + (z[j] - mz) * nz) < 2.0 * tol:
                     dx = x[j] - px
                     dy = y[j] - py
@@ -214,38 +145,11 @@ def _knn_features(x, y, z, multi, dest, cstart, ccount, cx, cy, gx0, gy0, ncx, n
             out[o, 7] = f3 / (f1 + f2 + f3) if f1 + f2 + f3 > 0 else np.nan
         inl = 0
         for t in range(m):
-            j = bj[t]
+            j = nbr[o, t]
             d = (x[j] - mx) * nx + (y[j] - my) * ny + (z[j] - mz) * nz
             if abs(d) < tol:
                 inl += 1
         out[o, 5] = inl / m
-
-
-@numba.njit(cache=True, nogil=True)
-def _order_by_cell_then_z(key, z, ncell):
-    """Indices sorting points by ``key`` (counting sort), then by ``z`` within a key."""
-    n = key.shape[0]
-    count = np.zeros(ncell + 1, np.int64)
-    for i in range(n):
-        count[key[i] + 1] += 1
-    for c in range(ncell):
-        count[c + 1] += count[c]
-    start = count.copy()
-    order = np.empty(n, np.int64)
-    for i in range(n):
-        order[start[key[i]]] = i
-        start[key[i]] += 1
-    for c in range(ncell):  # insertion sort by z: cells hold a few dozen points
-        lo, hi = count[c], count[c + 1]
-        for a in range(lo + 1, hi):
-            v = order[a]
-            zv = z[v]
-            b = a - 1
-            while b >= lo and z[order[b]] > zv:
-                order[b + 1] = order[b]
-                b -= 1
-            order[b + 1] = v
-    return order
 
 
 def point_features(x, y, z, multi, k: int = 16, radius: float = 1.5, tol: float = _PLANE_TOL,
@@ -259,8 +163,8 @@ def point_features(x, y, z, multi, k: int = 16, radius: float = 1.5, tol: float 
     ``tol`` of the fitted plane), ``multi`` (share of them from multi-return pulses). NaN
     where fewer than 3 neighbours, or for points outside ``query`` (a boolean mask: the
     points whose features are wanted; all points serve as neighbours). The neighbours
-    are chosen by (distance, position), so
-    the result for a point does not depend on the order or on points beyond ``radius``.
+    are chosen by (distance, position) (:class:`workers.knn.Neighbours`), so the result for a
+    point does not depend on the order or on points beyond ``radius``.
     """
     n = len(x)
     out = np.full((n, 8), np.nan)
@@ -270,8 +174,9 @@ def point_features(x, y, z, multi, k: int = 16, radius: float = 1.5, tol: float 
 
 
 def _features(x, y, z, multi, query_idx, k: int, radius, tol: float) -> np.ndarray:
-    """The raw features (columns of :func:`_knn_features`) of the points ``query_idx``, each
-    within ``radius`` (one value, or one per query point)."""
+    """The raw features (columns of :func:`_covariance_features`) of the points ``query_idx``,
+    each within ``radius`` (one value, or one per query point), from their neighbours in
+    :class:`workers.knn.Neighbours`' (distance, position) order."""
     x = np.asarray(x, np.float64)
     y = np.asarray(y, np.float64)
     z = np.asarray(z, np.float64)
@@ -280,22 +185,12 @@ def _features(x, y, z, multi, query_idx, k: int, radius, tol: float) -> np.ndarr
     if n == 0 or len(query_idx) == 0:
         return res
     radii = np.ascontiguousarray(np.broadcast_to(np.asarray(radius, np.float64), (len(query_idx),)))
-    cell = max(float(radii.min()) / 3.0, 0.25)
-    gx = np.floor(x / cell).astype(np.int64)
-    gy = np.floor(y / cell).astype(np.int64)
-    gx0, gy0 = gx.min(), gy.min()
-    gx -= gx0
-    gy -= gy0
-    ncx, ncy = int(gx.max()) + 1, int(gy.max()) + 1
-    # by cell, then by height (the kernel searches z slabs; ties are broken by position)
-    key = gy * ncx + gx
-    order = _order_by_cell_then_z(key, z, ncx * ncy)
-    ccount = np.bincount(key, minlength=ncx * ncy).astype(np.int64)
-    cstart = np.concatenate([[0], np.cumsum(ccount)[:-1]]).astype(np.int64)
-    dest = np.full(n, -1, np.int64)
-    dest[query_idx] = np.arange(len(query_idx))
-    _knn_features(x[order], y[order], z[order], np.asarray(multi, np.float64)[order], dest[order], cstart, ccount,
-                  gx[order], gy[order], int(gx0), int(gy0), ncx, ncy, cell, int(k), radii, float(tol), res)
+    multi = np.ascontiguousarray(multi, np.float64)
+    nb = Neighbours(x, y, z, int(k), cell=max(float(radii.min()) / 3.0, 0.25))  # cells of a third of the radius
+    for b in range(0, len(query_idx), _BLOCK):  # neighbour lists of a block at a time: bounded memory
+        sl = slice(b, b + _BLOCK)
+        idx, count = nb.within(query_idx[sl], radii[sl])
+        _covariance_features(nb.x, nb.y, nb.z, multi, idx, count, float(tol), res[sl])
     return res
 
 
