@@ -209,3 +209,24 @@ def test_ranked_knn_brute_force():
         assert cnt[row] == len(best)
         np.testing.assert_array_equal(idx[row, :cnt[row]], best)
         assert np.all(idx[row, cnt[row]:] == -1)
+
+
+@pytest.mark.realdata
+def test_ranked_knn_equals_old_search_on_an_ign_tile(shared_data):
+    """A survey on a centimetre grid: exact ties in distance are common."""
+    laspy = pytest.importorskip("laspy")
+    tiles = sorted((shared_data / "ign").glob("test_data_770*.laz"))
+    if not tiles:
+        pytest.skip("IGN sample tiles absent")
+    las = laspy.read(str(tiles[0]))
+    c = np.asarray(las.classification)
+    e = np.isin(c, (3, 4, 5, 6))  # the vendor's elevated points, as the classifier's
+    ox, oy = float(np.floor(las.x.min())), float(np.floor(las.y.min()))
+    x, y, z = np.asarray(las.x)[e] - ox, np.asarray(las.y)[e] - oy, np.asarray(las.z, np.float64)[e]
+    q = np.arange(0, len(x), 11)
+    rng = np.random.default_rng(0)
+    for k, radius in ((16, rng.uniform(1.5, 4.0, len(q))), (10, 1.5)):
+        ref_i, ref_n = old_neighbours(x, y, z, q, k, radius)
+        new_i, new_n = knn_within(x, y, z, q, k, radius)
+        np.testing.assert_array_equal(new_n, ref_n)
+        np.testing.assert_array_equal(new_i, ref_i)
