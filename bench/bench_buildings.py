@@ -79,11 +79,11 @@ def load_site(name: str, files, data: Path, own_dtm: bool = False) -> Site:
     import laspy
 
     from pointmill.catalog.grid import MosaicLayout, TileGrid
+    from pointmill.service.spec import shorthand_stages
     from pointmill.workers import raster
     from pointmill.workers.chunk import PointChunk
-    from pointmill.workers.ground import resolve
-    from pointmill.workers.noise import NoiseParams
     from pointmill.workers.pipeline import JobContext, process_points
+    from pointmill.workers.stages import make_stage
 
     cols = {k: [] for k in ("x", "y", "z", "c", "rn", "nr", "f")}
     for k, (f, unit) in enumerate(files):
@@ -107,9 +107,10 @@ def load_site(name: str, files, data: Path, own_dtm: bool = False) -> Site:
     chunk = PointChunk(x - ox, y - oy, z.astype(np.float64), np.ones(len(x), np.uint8), rn, nr, (ox, oy),
                        (ox - buffer, oy - buffer, ox + tile + buffer, oy + tile + buffer),
                        (ox, oy, ox + tile, oy + tile))
+    products = ("dsm", "dtm", "chm")
+    stages = shorthand_stages(products, {"ground": make_stage({"type": "ground", "method": "smrf", "preset": "urban"})})
     ctx = JobContext(output="", layout=MosaicLayout(TileGrid(tile, cell), 0, 0, 0, 0), crs_wkt="",
-                     products=("dsm", "dtm", "chm"), buffer=buffer, ground_method="smrf",
-                     ground_params=resolve("smrf", "urban"), noise_params=NoiseParams())
+                     stages=tuple(stages), products=products, buffer=buffer)
     prod = process_points(chunk, ctx)
     win = ctx.window
     out = prod.chunk
