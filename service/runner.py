@@ -28,6 +28,8 @@ from .machine import (Abort, Cancel, CancelChunks, ChunkDone, ChunkFailed, Chunk
 from .outcome import execute_chunk, result_fields
 from .progress import Progress
 from .report import MAX_REPORTED_FAILURES, MAX_REPORTED_LOST, MAX_REPORTED_WARNINGS, JobReport
+
+MAX_REPORTED_TILES = 1000  # per lost_files entry
 from .store import Ledger, MemoryLedger
 
 log = logging.getLogger(__name__)
@@ -76,6 +78,10 @@ class _Driver:
         self.t0 = clock()
         self.points_now = 0
         self.chunks_now = 0
+        self.prepass = None  # service.prepass.Prepass: each file decoded once (see attach_prepass)
+        self.pass_extras = False  # whether chunk_fn takes bins= and skip= (run_chunk does)
+        self.bad_files: dict[str, str] = {}  # path -> reason: files that could not be read at run time
+        self.peak_rss: dict[str, float] = {}  # worker -> its peak memory (MiB) seen after a chunk
         self.lost_read: dict[tuple[str, str], dict] = {}  # (path, kind) -> lost_files entry (read stage)
         self.attempts = _AttemptTracker(client, f"pointmill-{self.token}-")
         self.watch = _SchedulerWatch(client, scheduler_grace, clock)
@@ -191,6 +197,8 @@ class _Driver:
         else:
             outcome = {"ok": False, "worker": None, "seconds": None, "error": f"future {future.status}",
                        "error_type": "CancelledError", "retryable": True, "path": None}
+        if not outcome["ok"]:
+            outcome = self.explain_loss(key, future, outcome)
         self.outcomes[key] = outcome
         if outcome["ok"]:
             f = result_fields(outcome["result"])
@@ -261,7 +269,9 @@ class _Driver:
         with self.live_lock:
             self.live_stage.pop(a.key, None)
             self.live_read.pop(a.key, None)
+        extra = self.chunk_extra(task)
         fut = self.client.submit(execute_announced, self.chunk_fn, task, self.ctx, self.events_topic,
+                                 *((extra,) if extra else ()),
                                  key=f"pointmill-{self.token}-{a.key}-{a.attempt}", pure=False, retries=0)
         self.futures[a.key] = fut
         self.by_future[fut.key] = a.key
@@ -269,6 +279,8 @@ class _Driver:
 
     def mark(self, a: MarkChunk):
         o = self.outcomes.pop(a.key, {})
+        if a.state in (ChunkState.DONE, ChunkState.EMPTY, ChunkState.FAILED):
+            self.chunk_finished(a.key, o)
         with self.live_lock:
             self.live_stage.pop(a.key, None)
             read = self.live_read.pop(a.key, 0)
@@ -289,8 +301,8 @@ class _Driver:
             for item in f.get("skipped_files", []):
                 path, reason = (item if isinstance(item, (tuple, list)) else (item, ""))
                 self.skipped_files.append({"chunk": a.key, "path": str(path), "reason": str(reason)})
-                self.record_lost(a.key, {"path": path, "kind": "skipped", "points": 0,
-                                         "reason": f"left out of the chunk: {reason}"})
+                self.record_lost(a.key, {"path": path, "kind": "skipped", "points": _file_points(
+                    self.tasks.get(a.key), path), "reason": f"left out of the chunk: {reason}"})
             for e in f.get("lost", []):
                 self.record_lost(a.key, e)
         elif a.state is ChunkState.FAILED:
@@ -306,6 +318,75 @@ class _Driver:
             self.ledger.mark(a.key, a.state)
         if a.state is not ChunkState.PENDING:
             self.tasks.pop(a.key, None)
+
+    # -- reading: the scratch store, files unreadable at run time, memory --------------------
+    def chunk_extra(self, task) -> dict | None:
+        """What the chunk task gets besides (task, context): the bin results of its files read from
+        the scratch store, and the files already found unreadable (left out without trying)."""
+        if not self.pass_extras:
+            return None
+        extra = {}
+        if self.prepass is not None:
+            bins = self.prepass.inputs(task)
+            if bins:
+                extra["bins"] = bins
+        skip = {f.path: self.bad_files[f.path] for f in getattr(task, "files", ()) if f.path in self.bad_files}
+        if skip:
+            extra["skip"] = skip
+        return extra or None
+
+    def chunk_finished(self, key: str, outcome: dict) -> None:
+        task = self.tasks.get(key)
+        if self.prepass is not None and task is not None:
+            self.prepass.finished(task)
+        worker, peak = outcome.get("worker"), outcome.get("peak_rss_mb")
+        if worker and peak:
+            self.peak_rss[worker] = max(self.peak_rss.get(worker, 0.0), float(peak))
+        for item in (outcome.get("fields") or {}).get("skipped_files", []):
+            # quarantined for the rest of the job: the chunks still to run leave it out without trying
+            path, reason = (item if isinstance(item, (tuple, list)) else (item, ""))
+            self.bad_files.setdefault(str(path), str(reason))
+
+    def explain_loss(self, key: str, future, outcome: dict) -> dict:
+        """A chunk whose worker died: if a nanny killed that worker for memory, say so, naming the
+        chunk and the limit (and do not retry it: it would need as much memory again)."""
+        if outcome.get("error_type") not in ("KilledWorker", "CommClosedError", "CancelledError"):
+            return outcome
+        from .cluster import memory_kills
+
+        last = None
+        try:
+            exc = future.exception(timeout=0)
+            last = getattr(getattr(exc, "last_worker", None), "address", None)
+        except Exception:  # noqa: BLE001
+            pass
+        for k in memory_kills(self.client):
+            if future.key in k.get("keys", ()) or (last is not None and k.get("worker") == last):
+                rss, limit = k.get("rss"), k.get("limit")
+                what = (f"{rss / 2**20:.0f} MiB" if rss else "its memory") + (
+                    f" of a {limit / 2**20:.0f} MiB limit" if limit else "")
+                return {**outcome, "retryable": False, "error_type": "MemoryError",
+                        "error": f"chunk {key}: its worker {k.get('worker')} was killed for memory ({what}) while "
+                                 f"computing it; a lower chunk_points processes it in smaller sub-windows "
+                                 f"({outcome.get('error')})"}
+        return outcome
+
+    def reading_report(self, report: JobReport) -> None:
+        """The scratch store's figures, the workers' peak memory and the workers killed for memory
+        go to extras (files left out at run time are in ``lost_files``, with their tiles)."""
+        if self.prepass is not None:
+            report.extras["scratch"] = self.prepass.summary()
+        if self.peak_rss:
+            report.extras["worker_peak_mb"] = {w: round(v, 1) for w, v in sorted(self.peak_rss.items())}
+        from .cluster import memory_kills
+
+        kills = memory_kills(self.client)
+        if kills:
+            report.extras["memory_kills"] = [
+                {"worker": k.get("worker"), "rss_mb": round((k.get("rss") or 0) / 2**20),
+                 "limit_mb": round(k["limit"] / 2**20) if k.get("limit") else None,
+                 "chunks": sorted({_chunk_of(key) for key in k.get("keys", ()) if _chunk_of(key)})}
+                for k in kills]
 
     # -- reporting -------------------------------------------------------------------------
     def snapshot(self) -> Progress:
@@ -383,9 +464,12 @@ class _Driver:
             if len(self.lost_read) >= MAX_REPORTED_LOST:
                 return
             self.lost_read[k] = {"path": k[0], "stage": "read", "kind": k[1], "points": int(e.get("points", 0)),
-                                 "reason": str(e.get("reason", "")), "chunks": 1, "first_chunk": chunk}
+                                 "reason": str(e.get("reason", "")), "chunks": 1, "first_chunk": chunk,
+                                 "tiles": [chunk]}
         else:
             cur["chunks"] += 1
+            if len(cur["tiles"]) < MAX_REPORTED_TILES:
+                cur["tiles"] = sorted(cur["tiles"] + [chunk])
             if int(e.get("points", 0)) > cur["points"]:
                 cur["points"], cur["reason"] = int(e.get("points", 0)), str(e.get("reason", ""))
 
@@ -393,7 +477,7 @@ class _Driver:
 ATTEMPT_TOPIC = "pointmill-attempt"
 
 
-def execute_announced(chunk_fn, task, context, events: str | None = None) -> dict:
+def execute_announced(chunk_fn, task, context, events: str | None = None, extra: dict | None = None) -> dict:
     """:func:`~service.outcome.execute_chunk`, after telling the scheduler (an event on
     :data:`ATTEMPT_TOPIC`) that this worker starts this task: the driver counts an attempt lost
     when the worker dies before the task ends, which Dask itself retries without a trace."""
@@ -404,12 +488,12 @@ def execute_announced(chunk_fn, task, context, events: str | None = None) -> dic
         w = get_worker()
         msg = {"key": str(w.get_current_task()), "worker": w.address}
     except Exception:  # noqa: BLE001 - not on a worker (tests calling directly): nothing to count
-        return execute_chunk(chunk_fn, task, context, events)
+        return execute_chunk(chunk_fn, task, context, events, extra)
     try:  # a round trip, so that the scheduler has it even if this process dies the next instant
         sync(w.loop, w.scheduler.log_event, topic=ATTEMPT_TOPIC, msg=msg, callback_timeout=10)
     except Exception:  # noqa: BLE001 - an old scheduler: the batched stream (may lose an instant death)
         w.log_event(ATTEMPT_TOPIC, msg)
-    return execute_chunk(chunk_fn, task, context, events)
+    return execute_chunk(chunk_fn, task, context, events, extra)
 
 
 class _EventHub:
@@ -547,22 +631,31 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
             stop: threading.Event | None = None, max_in_flight: int | None = None, max_attempts: int = 3,
             policy: RetryPolicy | None = None, chunk_fn: Callable | None = None, n_workers: int | None = None,
             progress_interval: float = 0.5, clock: Callable[[], float] = time.monotonic,
-            scheduler_grace: float = 10.0) -> JobReport:
+            scheduler_grace: float = 10.0, scratch: bool = True, scratch_bytes: float | None = None,
+            local: bool = True, memory_limit=None) -> JobReport:
     """Run one job to its end on Dask and return its report.
 
     ``prepared`` defaults to ``service.job.prepare_job(spec)`` and ``chunk_fn`` to
     ``workers.pipeline.run_chunk``. With neither ``client`` nor ``scheduler`` a LocalCluster
-    of ``n_workers`` (default: one per core) single-threaded processes is started and closed.
+    of ``n_workers`` (default: one per core) single-threaded processes is started and closed;
+    a small job (``service.cluster.SMALL_JOB_POINTS``) runs on ``n_workers`` threads of this
+    process instead, unless ``local`` is false. ``memory_limit`` (bytes or "2GiB") is the
+    LocalCluster's per-worker limit (Dask's default: the machine's memory shared out); a worker
+    killed for memory is reported naming its chunk.
     ``cancel`` ends the job as ``cancelled``; ``stop`` halts it without a final state (the
     report's state stays ``running``) so that it can be resumed from ``ledger``. When the client
     loses its scheduler for ``scheduler_grace`` seconds (or closes), the job ends ``failed`` with a
     :class:`~pointmill.errors.ClusterError` naming the scheduler; chunks in flight are recorded
-    cancelled, so the ledger resumes them later.
+    cancelled, so the ledger resumes them later. With ``scratch`` (and the default ``chunk_fn``,
+    and an output on a file system), each file feeding several chunks is decoded once into a
+    scratch store beside the output (:mod:`service.prepass`), holding at most ``scratch_bytes``
+    of blocks waiting to be read.
     """
     if prepared is None:
         from .job import prepare_job
 
         prepared = prepare_job(spec)
+    default_fn = chunk_fn is None
     if chunk_fn is None:
         from pointmill.workers.pipeline import run_chunk as chunk_fn
     if policy is None:
@@ -571,9 +664,22 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
 
     from .lock import output_lock
 
+    made_here = None
     with output_lock(getattr(spec, "output", None)), contextlib.ExitStack() as cleanup:
         if client is None:
-            client = connect(cleanup, scheduler, n_workers)
+            from .cluster import local_options
+
+            opts = local_options(prepared, n_workers) if scheduler is None and local else {}
+            if memory_limit is not None and scheduler is None:
+                opts["memory_limit"] = memory_limit
+            client = connect(cleanup, scheduler, opts.pop("n_workers", n_workers), **opts)
+            if scheduler is None:
+                from .cluster import describe_local
+
+                made_here = describe_local(opts, n_workers)
+        from .cluster import watch_memory_kills
+
+        watch_memory_kills(client)
         window = max_in_flight or default_window(client)
         total = getattr(prepared, "total", None)
         machine = JobMachine(window=window, policy=policy, total=total,
@@ -582,6 +688,7 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
                       progress=progress, cancel=cancel, stop=stop, progress_interval=progress_interval,
                       clock=clock, resize=max_in_flight is None, scheduler_grace=scheduler_grace)
         cleanup.callback(drv.attempts.close)
+        attach_prepass(drv, prepared, cleanup, enabled=default_fn and scratch, budget=scratch_bytes)
         try:
             drv.run()
         except Exception as exc:  # the task stream or the cluster failed: the job fails, in-flight work stops
@@ -596,6 +703,9 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
                     log.exception("while aborting")
                     drv.final = FinishJob(JobState.FAILED, f"{type(exc).__name__}: {exc}")
         report = drv.report()
+        drv.reading_report(report)
+        if made_here is not None:
+            report.extras["local_cluster"] = made_here
         if drv.watch.lost:  # nothing more can run on this client: the overviews wait for the resumed job
             return report
         finish = getattr(prepared, "finish", None)  # the mosaic's overviews, after every tile is written
@@ -606,3 +716,40 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
                 log.exception("overviews failed")
                 report.state, report.error = JobState.FAILED, f"overviews: {type(exc).__name__}: {exc}"
         return report
+
+
+def attach_prepass(drv: _Driver, prepared, cleanup: contextlib.ExitStack, *, enabled: bool = True,
+                   budget: float | None = None) -> None:
+    """Give the driver its scratch store (when ``enabled`` and the job's output is on a file system),
+    removed by ``cleanup``; chunk tasks of the default chunk function then get ``bins`` and ``skip``."""
+    drv.pass_extras = enabled
+    if not enabled or getattr(prepared, "plan", None) is None:
+        return
+    from .prepass import Prepass, remove_stale, scratch_root
+
+    output = prepared.spec.output
+    if scratch_root(output, drv.token) is None:
+        return
+    try:
+        remove_stale(output)
+        drv.prepass = Prepass(prepared, drv.client, drv.token, ledger=drv.ledger, budget=budget)
+    except OSError as exc:  # no room beside the output: every chunk reads its files itself
+        log.warning("no scratch store beside %s (%s): files feeding several chunks are decoded by each", output, exc)
+        return
+    cleanup.callback(drv.prepass.close)
+
+
+def _file_points(task, path) -> int:
+    """The points the catalogue lists for ``path`` among ``task``'s files (0 when unknown)."""
+    for f in getattr(task, "files", ()) or ():
+        if str(getattr(f, "path", "")) == str(path):
+            return int(getattr(f, "point_count", 0) or 0)
+    return 0
+
+
+def _chunk_of(task_key: str) -> str | None:
+    """The chunk key (``t_I_J``) inside a chunk task's Dask key ``pointmill-TOKEN-t_I_J-ATTEMPT``."""
+    import re
+
+    m = re.match(r"^pointmill-[0-9a-f]+-(t_-?\d+_-?\d+)-\d+$", str(task_key))
+    return m.group(1) if m else None

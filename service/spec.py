@@ -229,6 +229,9 @@ class JobSpec(_Strict):
     dsm: Any = Field(None, exclude=True, description="[dsm]: the DSM stage's options")
     dtm: Any = Field(None, exclude=True, description="[dtm]: the DTM stage's options")
     morphology: Any = Field(None, exclude=True, description="[morphology]: the morphology stage's options")
+    chunk_points: int = Field(5_000_000, ge=10_000, le=2_000_000_000, description=(
+        "a chunk expected to read more points than this is processed in sub-windows of its tile, one after "
+        "the other, so that a worker's memory stays bounded (the tile is still written once, and the same)"))
     grid_dir: str | None = Field(None, description="folder of PROJ grids (geoids) to use")
     helmert: list[HelmertSpec] = Field(default_factory=list,
                                        description="user Helmert transformations, per source CRS")
@@ -441,6 +444,13 @@ class JobSpec(_Strict):
 
     @model_validator(mode="after")
     def _buffer(self):
+        if self.buffer is not None:  # what a stage cannot run without, seams accepted or not
+            hard = {s.type: s.min_buffer(self.cell) for s in self.stages}
+            worst = max(hard, key=hard.get, default=None)
+            if worst is not None and self.effective_buffer() < hard[worst] - 1e-9:
+                raise OptionError("buffer", f"{self.buffer:g} m is less than the {hard[worst]:g} m the {worst} stage "
+                                            f"cannot run without, even with allow_seams; give at least "
+                                            f"buffer = {hard[worst]:g}")
         if self.buffer is not None and not self.allow_seams:
             need = self.required_buffer()
             if self.effective_buffer() < need - 1e-9:

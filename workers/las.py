@@ -59,7 +59,20 @@ class LasSource(PointSource):
         return True
 
     def read(self, path: str, box=None) -> tuple[FilePoints, int]:
-        parts = []
+        parts, n_read, lost = [], 0, {}
+        for part, n in self.parts(path, box):
+            n_read += n
+            add_lost(lost, part.lost)
+            if len(part):
+                parts.append(part)
+        out = FilePoints.concat(parts) if parts else FilePoints.empty()
+        out.lost = lost
+        return out, n_read
+
+    def parts(self, path: str, box=None):
+        """The file streamed: (points kept of one ``chunk_iterator`` step, with their ``lost`` counts;
+        points decoded in it). After the last step, the points decoded must be those the header
+        claims, and some must be usable (else :class:`UnreadableFileError`)."""
         n_read = 0
         lost: dict = {}
         try:
@@ -69,6 +82,8 @@ class LasSource(PointSource):
                     raise UnreadableFileError(path, "LAZ file, but no LAZ backend is installed "
                                                     "(pip install 'laspy[lazrs]')")
                 check_before_decoding(path, header)
+                claimed = int(header.point_count)
+                pending = None  # one step held back, so that the last is yielded after the file's checks
                 for pts in reader.chunk_iterator(READ_CHUNK):
                     n_read += len(pts)
                     x, y, z = (np.asarray(a, np.float64) for a in (pts.x, pts.y, pts.z))
@@ -76,9 +91,10 @@ class LasSource(PointSource):
                     add_lost(lost, bad)
                     part = FilePoints.kept(x, y, z, pts.classification, pts.return_number,
                                            pts.number_of_returns, _withheld(pts), box, valid)
-                    if len(part):
-                        parts.append(part)
-                claimed = int(header.point_count)
+                    part.lost = dict(bad)
+                    if pending is not None:
+                        yield pending
+                    pending = (part, len(pts))
         except UnreadableFileError:
             raise
         except (OSError, ValueError, RuntimeError, laspy.errors.LaspyException) as exc:
@@ -89,8 +105,5 @@ class LasSource(PointSource):
         if n_read and sum(lost.values()) >= n_read:
             raise UnreadableFileError(path, f"none of its {n_read:,} points is usable: " + ", ".join(
                 f"{n:,} {k.replace('_', ' ')}" for k, n in sorted(lost.items())))
-        out = FilePoints.concat(parts)
-        if not parts:
-            out = FilePoints.empty()
-        out.lost = lost
-        return out, n_read
+        if pending is not None:
+            yield pending

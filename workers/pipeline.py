@@ -19,6 +19,7 @@ import numpy as np
 
 from pointmill.catalog.grid import MosaicLayout
 from pointmill.catalog.plan import ChunkTask
+from pointmill.errors import UnreadableFileError
 
 from . import raster
 from .chunk import PointChunk
@@ -50,10 +51,11 @@ class JobContext:
     # apply exactly these and never plan one of their own
     transforms: tuple = ()
     mosaic_id: str = ""  # pointmill:mosaic_id of the mosaic this context writes (from create_mosaic)
+    window_tile: float | None = None  # side of the window processed, when a tile is split into sub-windows
 
     @property
     def window(self) -> raster.RasterWindow:
-        return raster.RasterWindow(self.layout.grid.tile, self.layout.grid.cell, self.buffer)
+        return raster.RasterWindow(self.window_tile or self.layout.grid.tile, self.layout.grid.cell, self.buffer)
 
     @cached_property
     def stage_windows(self) -> tuple[tuple[float, float], ...]:
@@ -99,6 +101,19 @@ class ChunkProducts:
     timings: dict[str, float]
 
 
+def _run_stages(chunk: PointChunk, layers: dict, ctx: JobContext, win, which, timings: dict):
+    """Run the job's stages of indices ``which`` in order on ``chunk`` (``win``: its window, origin set),
+    each given its (final, margin) (:func:`workers.stages.stage_windows`); their times add into ``timings``."""
+    for i in which:
+        stage = ctx.stages[i]
+        final, margin = ctx.stage_windows[i]
+        stage_event(stage.type)  # progress: the chunk enters this stage
+        tic = time.perf_counter()
+        chunk, layers = stage(chunk, layers, replace(win, final=final, margin=margin))
+        _add(timings, stage.type, time.perf_counter() - tic)
+    return chunk, layers
+
+
 def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     """Every stage between reading and writing, on an in-memory chunk (pure: no I/O).
 
@@ -107,14 +122,9 @@ def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
     (:func:`workers.stages.stage_windows`): the ground filter sees the points within
     ``buffer − noise reach`` of the tile, the DTM covers the tile plus what morphology needs.
     """
-    t = {}
+    t: dict[str, float] = {}
     win = replace(ctx.window, origin=tuple(chunk.origin))
-    layers: dict[str, np.ndarray] = {}
-    for stage, (final, margin) in zip(ctx.stages, ctx.stage_windows):
-        stage_event(stage.type)  # progress: the chunk enters this stage
-        tic = time.perf_counter()
-        chunk, layers = stage(chunk, layers, replace(win, final=final, margin=margin))
-        t[stage.type] = time.perf_counter() - tic
+    chunk, layers = _run_stages(chunk, {}, ctx, win, range(len(ctx.stages)), t)
     return ChunkProducts(chunk, layers, t)
 
 
@@ -153,34 +163,60 @@ def _writer(ctx: JobContext) -> MosaicWriter:
     return w
 
 
-def run_chunk(task: ChunkTask, ctx: JobContext) -> ChunkResult:
-    """Read, process and write one chunk. Raises on failure (the runner retries)."""
+def run_chunk(task: ChunkTask, ctx: JobContext, bins: dict | None = None, skip: dict | None = None) -> ChunkResult:
+    """Read, process and write one chunk. Raises on failure (the runner retries).
+
+    ``bins`` (file id → what the scratch store's bin task returned) and ``skip`` ({path: reason}
+    of files known to be unreadable) are passed on to :func:`~workers.reader.read_chunk`. A file
+    that cannot be read is left out (listed in ``skipped_files``, with a warning) rather than
+    failing the tile. A chunk with ``split`` > 1 is processed in sub-windows (:func:`_split_layers`)
+    and written once.
+    """
     t0 = time.perf_counter()
-    stage_event("read")
-    chunk, stats = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms)
-    t_read = time.perf_counter() - t0
-    n_tile = int(chunk.in_tile().sum()) if len(chunk) else 0
-    stage_event("read", points=int(stats["points_read"]), done=True)
-    if len(chunk):
-        prod = process_points(chunk, ctx)
-        layers, timings = prod.layers, prod.timings
-    else:
-        layers, timings = _empty_layers(ctx), {}
-    stage_event("write")
-    tic = time.perf_counter()
-    tiles = crop_tile(ctx, layers)
-    _writer(ctx).write_tile(task.ti, task.tj, tiles)
-    timings["write"] = time.perf_counter() - tic
-    timings["read"] = t_read
+    timings: dict[str, float] = {}
+    skipped: dict[str, str] = {}
+    stats = {"points_read": 0, "transforms": {}, "lost": []}
+    windows = task.windows()
+    local = None
+    try:
+        stage_event("read")
+        if len(windows) == 1:
+            chunk, st = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms, bins=bins, skip=skip)
+            timings["read"] = time.perf_counter() - t0
+            _merge_stats(stats, skipped, st)
+            stage_event("read", points=int(stats["points_read"]), done=True)
+            n_tile = int(chunk.in_tile().sum()) if len(chunk) else 0
+            if len(chunk):
+                prod = process_points(chunk, ctx)
+                layers = prod.layers
+                timings.update(prod.timings)
+            else:
+                layers = _empty_layers(ctx)
+            del chunk
+        else:
+            bins, local = _bin_locally(task, ctx, dict(bins or {}), skip or {}, timings)
+            layers, n_tile = _split_layers(task, ctx, windows, bins, skip, timings, stats, skipped)
+        stage_event("write")
+        tic = time.perf_counter()
+        tiles = crop_tile(ctx, layers)
+        _writer(ctx).write_tile(task.ti, task.tj, tiles)
+        timings["write"] = time.perf_counter() - tic
+    finally:
+        if local is not None:
+            import shutil
+
+            shutil.rmtree(local, ignore_errors=True)
+    _drop_blocks(bins, windows, local)
+    warnings = [f"{path} could not be read and was left out of this tile: {reason}" for path, reason in skipped.items()]
     # empty: the tile holds no cell with data (a tile without points of its own may still hold
     # terrain filled from the buffer's ground points)
     has_data = n_tile > 0 or any(np.isfinite(tiles[k]).any() for k in ("dsm", "dtm", "chm") if k in tiles)
     return ChunkResult(
         key=task.key, points=n_tile, seconds=time.perf_counter() - t0,
         status="done" if has_data else "empty", timings=timings, points_read=stats["points_read"],
-        warnings=_product_warnings(ctx, tiles, n_tile),
+        warnings=warnings + _product_warnings(ctx, tiles, n_tile),
         worker=f"{socket.gethostname()}:{os.getpid()}", transforms=stats["transforms"],
-        lost=stats.get("lost", []),
+        skipped_files=list(skipped.items()), lost=_unique_lost(stats["lost"]),
     )
 
 
@@ -189,6 +225,144 @@ def _product_warnings(ctx: JobContext, tiles: dict, n_tile: int) -> list[str]:
     if not n_tile or "dtm" not in tiles or not np.isnan(tiles["dtm"]).all():
         return []
     return [f"no ground point in the chunk (ground method {ctx.ground_method!r}): its DTM and CHM are empty"]
+
+
+def _unique_lost(entries: list[dict]) -> list[dict]:
+    """One entry per (file, kind): a file read by several sub-windows reports its counts once."""
+    out: dict = {}
+    for e in entries:
+        out.setdefault((e.get("path"), e.get("kind")), e)
+    return list(out.values())
+
+
+def _merge_stats(stats: dict, skipped: dict, st: dict) -> None:
+    stats["points_read"] += st["points_read"] + st.get("from_scratch", 0)
+    stats["transforms"].update(st["transforms"])
+    stats["lost"].extend(st.get("lost", []))
+    for path, reason in st["skipped"]:
+        skipped.setdefault(path, reason)
+
+
+def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings: dict, stats: dict,
+                  skipped: dict) -> tuple[dict[str, np.ndarray], int]:
+    """The buffered layers of a tile computed one sub-window at a time, equal to a whole-tile run.
+
+    The tile's buffered box is partitioned among the sub-windows (each owns its part of the tile,
+    and the border ones the adjacent part of the buffer); each reads its part plus the full
+    buffer around it and runs the job's point stages (``split_mode`` "points": noise, ground), so
+    the classes of the points it owns are those of a whole-tile run (every stage is seam-free).
+    Its owned non-noise points then go into the tile's highest returns (exact in any order) and
+    its owned ground points, thinned as the DTM stage thins them (per square of the global grid,
+    so exactly as a whole run thins them), into one chunk of the tile's ground; the raster stages
+    ("rasters": DSM, DTM, CHM) run once on it at the end. Memory: one sub-window's points, the
+    tile's rasters and the thinned ground.
+    """
+    from .chunk import CLASS_GROUND, CLASS_NOISE
+    from .stages.dsm import HIGHEST
+
+    ox, oy = task.tile_bounds[0], task.tile_bounds[1]
+    win = replace(ctx.window, origin=(ox, oy))  # the whole tile's window
+    modes = [s.split_mode for s in ctx.stages]
+    point_stages = [i for i, m in enumerate(modes) if m == "points"]
+    raster_stages = [i for i, m in enumerate(modes) if m == "rasters"]
+    dtm = ctx.stage("dtm")
+    thin = dtm.thin if dtm is not None else 0.0
+    k = task.split
+    high = np.full(win.shape, np.nan)
+    gx, gy, gz = [], [], []
+    n_tile = 0
+    seen = False
+    for key, bounds, tile_bounds, (a, c) in windows:
+        tic = time.perf_counter()
+        chunk, st = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms, bins=bins,
+                               window=(key, bounds, tile_bounds), skip=skip)
+        _add(timings, "read", time.perf_counter() - tic)
+        _merge_stats(stats, skipped, st)
+        stage_event("read", points=int(stats["points_read"]))
+        if not len(chunk):
+            continue
+        seen = True
+        wctx = replace(ctx, window_tile=tile_bounds[2] - tile_bounds[0])
+        n_tile += int(chunk.in_tile().sum())
+        chunk, _ = _run_stages(chunk, {}, wctx, replace(wctx.window, origin=tuple(chunk.origin)), point_stages,
+                               timings)
+        tic = time.perf_counter()
+        dx, dy = tile_bounds[0] - ox, tile_bounds[1] - oy  # exact: both are whole multiples of the cells
+        x, y = chunk.x + dx, chunk.y + dy  # local to the tile's corner, as a whole-tile read gives them
+        own = np.ones(len(chunk), bool)
+        if a > 0:
+            own &= x >= dx
+        if a < k - 1:
+            own &= x < tile_bounds[2] - ox
+        if c > 0:
+            own &= y >= dy
+        if c < k - 1:
+            own &= y < tile_bounds[3] - oy
+        cls = chunk.classification
+        if raster_stages:
+            v = own & (cls != CLASS_NOISE)
+            high = np.fmax(high, raster.highest(win, x[v], y[v], chunk.z[v]))
+        if dtm is not None:
+            g = own & (cls == CLASS_GROUND)
+            if thin > 0 and g.any():
+                tx, ty, tz = raster.thin_nearest_centre(x[g], y[g], chunk.z[g], thin * win.cell, win.origin)
+            else:
+                tx, ty, tz = x[g], y[g], chunk.z[g]
+            gx.append(tx)
+            gy.append(ty)
+            gz.append(tz)
+        _add(timings, "dsm", time.perf_counter() - tic)  # the highest returns, as in the DSM stage
+        del chunk, x, y, cls
+    stage_event("read", points=int(stats["points_read"]), done=True)
+    if not seen:  # no point anywhere in the buffered box: as a whole-tile run, empty layers
+        return _empty_layers(ctx), 0
+    # the tile's thinned ground as one chunk (the raster stages read its ground points and,
+    # through HIGHEST, the highest non-noise return of each cell)
+    gx, gy, gz = (np.concatenate(v) if v else np.empty(0) for v in (gx, gy, gz))
+    n = len(gx)
+    ground = PointChunk(gx, gy, gz, np.full(n, CLASS_GROUND, np.uint8), np.ones(n, np.uint8), np.ones(n, np.uint8),
+                        (ox, oy), tuple(task.bounds), tuple(task.tile_bounds), ctx.crs_wkt)
+    _, layers = _run_stages(ground, {HIGHEST: high}, ctx, win, raster_stages, timings)
+    layers.pop(HIGHEST, None)
+    return layers, n_tile
+
+
+def _add(d: dict, k: str, v: float) -> None:
+    d[k] = d.get(k, 0.0) + v
+
+
+def _bin_locally(task: ChunkTask, ctx: JobContext, bins: dict, skip: dict, timings: dict):
+    """A split chunk's files that no bin task has binned, decoded once into a private scratch folder
+    (rather than once per sub-window): (bins including them, that folder)."""
+    import tempfile
+
+    from .scratch import BinTask, bin_file
+
+    todo = [f for f in task.files if f.id not in bins and f.path not in skip and not f.is_copc]
+    if not todo:
+        return bins, None
+    tic = time.perf_counter()
+    root = tempfile.mkdtemp(prefix=f"pointmill-{task.key}-")
+    wins = tuple((k, b) for k, b, _, _ in task.windows())
+    for ref in todo:
+        try:
+            bins[ref.id] = bin_file(BinTask(ref, wins, root), ctx.crs_wkt, ctx.transforms)
+        except UnreadableFileError as exc:
+            bins[ref.id] = {"ok": False, "path": ref.path, "error": str(exc)}
+    _add(timings, "read", time.perf_counter() - tic)
+    return bins, root
+
+
+def _drop_blocks(bins, windows, local) -> None:
+    """This chunk's blocks in the job's scratch store, once its tile is written (nobody else reads them)."""
+    if not bins:
+        return
+    from .scratch import drop_block
+
+    for res in bins.values():
+        if isinstance(res, dict) and res.get("ok") and (local is None or not str(res.get("dir", "")).startswith(local)):
+            for key, *_ in windows:
+                drop_block(res, key)
 
 
 def _empty_layers(ctx: JobContext) -> dict[str, np.ndarray]:

@@ -18,27 +18,27 @@ import numba
 import numpy as np
 from scipy import ndimage
 
-from .grids import RasterWindow, sample_bilinear  # noqa: F401 - the chunk's window, and sampling it
+from .grids import RasterWindow, _extreme_per_cell, sample_bilinear  # noqa: F401 - the chunk's window, and sampling it
+
+
+def _extremes(win: RasterWindow, x, y, z, sign: float, fill: float) -> np.ndarray:
+    h, w = win.shape
+    c0, r0 = win.global_corner
+    flat = np.full(h * w, fill)
+    _extreme_per_cell(np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(z, np.float64),
+                      float(win.origin[0]), float(win.origin[1]), c0, r0, float(win.cell), h, w, sign, flat)
+    flat[flat == fill] = np.nan
+    return flat.reshape(h, w)
 
 
 def highest(win: RasterWindow, x, y, z) -> np.ndarray:
     """Highest z per cell (NaN where a cell holds no point)."""
-    row, col, inside = win.cell_index(x, y)
-    h, w = win.shape
-    flat = np.full(h * w, -np.inf)
-    np.maximum.at(flat, row[inside] * w + col[inside], z[inside])
-    flat[np.isneginf(flat)] = np.nan
-    return flat.reshape(h, w)
+    return _extremes(win, x, y, z, 1.0, -np.inf)
 
 
 def lowest(win: RasterWindow, x, y, z) -> np.ndarray:
     """Lowest z per cell (NaN where a cell holds no point)."""
-    row, col, inside = win.cell_index(x, y)
-    h, w = win.shape
-    flat = np.full(h * w, np.inf)
-    np.minimum.at(flat, row[inside] * w + col[inside], z[inside])
-    flat[np.isposinf(flat)] = np.nan
-    return flat.reshape(h, w)
+    return _extremes(win, x, y, z, -1.0, np.inf)
 
 
 def count(win: RasterWindow, x, y) -> np.ndarray:

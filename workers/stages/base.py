@@ -59,10 +59,25 @@ class Stage(BaseModel):
     description: ClassVar[str] = ""
     reads: ClassVar[tuple[str, ...]] = ()
     requires: ClassVar[tuple[str, ...]] = ()
+    #: how a chunk over ``chunk_points`` runs the stage in sub-windows (:func:`workers.pipeline._split_layers`):
+    #: "points", on each sub-window's points (it only classifies them, within its neighbourhood);
+    #: "rasters", once on the tile, from the sub-windows' highest non-noise returns per cell and their
+    #: ground points; "never", it needs the chunk's points at once (a job holding it never splits a chunk)
+    split_mode: ClassVar[str] = "never"
 
     def neighbourhood(self, cell: float) -> float:
         """How far (m, in x and in y) a result of this stage depends on its input, for base cells of ``cell`` m."""
         return 0.0
+
+    def min_buffer(self, cell: float) -> float:
+        """The smallest buffer (m) this stage can run with at all, even when a job accepts seams
+        (``allow_seams``): 0 unless its kernels need a margin around the tile."""
+        return 0.0
+
+    def binning_cells(self) -> tuple[float, ...]:
+        """Cells (m) other than the base cell on which the stage bins points (globally aligned): a
+        sub-window's side must be a whole multiple of each (:func:`workers.stages.split_quantum`)."""
+        return ()
 
     def outputs(self, layout) -> tuple[Layer, ...]:
         """The layers this stage writes into a mosaic of ``layout`` (a :class:`catalog.grid.MosaicLayout`)."""

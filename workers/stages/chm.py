@@ -13,6 +13,7 @@ class ChmStage(Stage):
     """Canopy height model: DSM − DTM, clamped at 0 (cell by cell: no reach of its own)."""
 
     type: ClassVar[str] = "chm"
+    split_mode: ClassVar[str] = "rasters"
     description: ClassVar[str] = "canopy height model: DSM - DTM, clamped at 0"
     reads: ClassVar[tuple[str, ...]] = ("dsm", "dtm")
     requires: ClassVar[tuple[str, ...]] = ("dsm", "dtm")

@@ -37,6 +37,7 @@ class DsmStage(Stage):
     """Digital surface model: the highest point per cell; holes up to ``fill_holes`` cells wide are filled."""
 
     type: ClassVar[str] = "dsm"
+    split_mode: ClassVar[str] = "rasters"
     description: ClassVar[str] = "digital surface model: the highest non-noise point per cell, small holes filled"
     reads: ClassVar[tuple[str, ...]] = ("noise",)
 

@@ -25,6 +25,7 @@ class DtmStage(Stage):
     """
 
     type: ClassVar[str] = "dtm"
+    split_mode: ClassVar[str] = "rasters"
     description: ClassVar[str] = ("digital terrain model: linear TIN of the ground points within max_gap, "
                                   "nearest ground value within max_fill (flagged in dtm_filled)")
     reads: ClassVar[tuple[str, ...]] = ("noise", "ground")

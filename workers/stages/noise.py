@@ -16,6 +16,7 @@ class NoiseStage(Stage):
     """Flag noise as class 7 (nothing is deleted): statistical and isolated outliers, low and high outliers."""
 
     type: ClassVar[str] = "noise"
+    split_mode: ClassVar[str] = "points"
     description: ClassVar[str] = (
         "statistical outliers (k-NN mean distance above μ + kσ over a moving window), optionally isolated points, "
         "and low and high outliers (far below or above every nearby cell's lowest or highest point) become class 7")
@@ -47,6 +48,14 @@ class NoiseStage(Stage):
     high: bool = Field(True, description="flag points well above their neighbours' highest points")
     high_threshold: float = Field(15.0, gt=0, le=1000, description="height (m) above every other nearby point that makes a high outlier")
     high_rank: int = Field(2, ge=2, le=32, description="the same for high noise")
+
+    def binning_cells(self) -> tuple[float, ...]:
+        out = []
+        if self.enabled and (self.sor or self.isolated):
+            out.append(self.sor_cell)
+        if self.enabled and (self.low or self.high):
+            out.append(self.low_cell)
+        return tuple(out)
 
     def neighbourhood(self, cell: float | None = None) -> float:
         """How far (m, in x and in y: the chunk buffer is a box) a point's verdict depends
