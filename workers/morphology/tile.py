@@ -18,48 +18,7 @@ the tile proper (``params.cell`` metres, 100 m by default; the tile holds whole 
 
 Wind directions are **meteorological**: θ is the direction the wind blows *from*, in
 degrees clockwise from north (0° = a north wind, 90° = an east wind). See :data:`WIND_CONVENTION`.
-
-Frontal area
-------------
-λf(θ) is the area of the building walls facing the wind, projected on a plane normal to
-the wind, over the cell's plan area: ``(1/A) ∫∫ max(0, ∂h/∂s) dA`` with s the downwind
-coordinate, over the whole cell (not along a sample line as UMEP does). For a box of
-side b and height h this is h·b for a wind normal to a face and h·b·(|sin θ| + |cos θ|) at
-angle θ to it. The integral is split into walls and roof slopes.
-
-*Walls* are the pixel edges between a building pixel and a lower one (open ground, or a
-roof at least ``wall_step`` lower). Rasterised from points, a wall is a staircase, and a
-ragged one where it passes close to a row of pixel centres: one-pixel teeth whose faces
-look along the wall. Counting edge faces turns the teeth into frontal area whenever the
-wind runs along a wall (+35 % for a wall 0.05 m from a row of centres). So walls are
-measured as fitted lines (:mod:`workers.walls`): the edges are linked into chains around
-each roof level, the chains cut at their corners, and each edge gets the line fitted to
-its wall within ``wall_fit_radius`` metres along the chain (on sub-pixel wall points when
-``wall_offset``, the points' Voronoi signed distance, is given). An edge is then a piece
-of its wall of length L = nₑ·n̂ (nₑ its own normal, n̂ the fitted one: the teeth's faces,
-across the wall, have none), and at every corner the tip the raster cut off, between the
-chain's turning vertex and the intersection of the two fitted lines, is added to both
-walls. A piece facing the wind (ŵ: unit vector to where the wind comes from) contributes
-Δh·c·L·(n̂·ŵ): the fitted wall's length projected normal to the wind. The fitted normal
-is uncertain by about a degree on a 10 m wall (the raster places a ragged wall to a
-quarter of a cell), which max(0, ·) would turn into frontal area for walls along the wind;
-so a wall only counts once it drifts across the wind by more than half a cell over the
-stretch it was fitted to (in full from one cell: ``_DRIFT``), which is what the raster
-can resolve.
-
-*Roof slopes* add the positive part of the downwind slope of the roof: a least-squares
-plane through the 3 × 3 pixels of the same roof around each building pixel, where it is
-at least ``roof_min_slope`` steep (the noise of the points' heights on a flat roof would
-otherwise add a few per cent).
-
-Each piece belongs to the cell of its edge's higher pixel and each roof pixel to its own
-cell, so a wall on a cell (or tile) boundary is counted exactly once. Every step is local
-(an edge's line depends on the chain within :func:`workers.walls.reach` cells of it, and
-the roof planes on one pixel around): a tile computed with :func:`buffer_cells_needed`
-cells of buffer equals the same area computed as part of a larger one.
-
-The wall area index uses the same pieces: Σ Δh·c·L / A, the fitted walls' true length
-times their height.
+How λf is measured: :func:`tile_morphology`.
 """
 from __future__ import annotations
 
@@ -110,6 +69,46 @@ def tile_morphology(building_height: np.ndarray, veg_height: np.ndarray | None, 
     points and the others, which places walls to a fraction of a cell
     (:func:`workers.buildings.object_rasters` gives it).
     Returns the layers listed in the module docstring, north-up, on the tile's morphology grid.
+
+    *Frontal area.* λf(θ) is the area of the building walls facing the wind, projected on a plane normal to
+    the wind, over the cell's plan area: ``(1/A) ∫∫ max(0, ∂h/∂s) dA`` with s the downwind
+    coordinate, over the whole cell (not along a sample line as UMEP does). For a box of
+    side b and height h this is h·b for a wind normal to a face and h·b·(|sin θ| + |cos θ|) at
+    angle θ to it. The integral is split into walls and roof slopes.
+
+    *Walls* are the pixel edges between a building pixel and a lower one (open ground, or a
+    roof at least ``wall_step`` lower). Rasterised from points, a wall is a staircase, and a
+    ragged one where it passes close to a row of pixel centres: one-pixel teeth whose faces
+    look along the wall. Counting edge faces turns the teeth into frontal area whenever the
+    wind runs along a wall (+35 % for a wall 0.05 m from a row of centres). So walls are
+    measured as fitted lines (:mod:`workers.walls`): the edges are linked into chains around
+    each roof level, the chains cut at their corners, and each edge gets the line fitted to
+    its wall within ``wall_fit_radius`` metres along the chain (on sub-pixel wall points when
+    ``wall_offset``, the points' Voronoi signed distance, is given). An edge is then a piece
+    of its wall of length L = nₑ·n̂ (nₑ its own normal, n̂ the fitted one: the teeth's faces,
+    across the wall, have none), and at every corner the tip the raster cut off, between the
+    chain's turning vertex and the intersection of the two fitted lines, is added to both
+    walls. A piece facing the wind (ŵ: unit vector to where the wind comes from) contributes
+    Δh·c·L·(n̂·ŵ): the fitted wall's length projected normal to the wind. The fitted normal
+    is uncertain by about a degree on a 10 m wall (the raster places a ragged wall to a
+    quarter of a cell), which max(0, ·) would turn into frontal area for walls along the wind;
+    so a wall only counts once it drifts across the wind by more than half a cell over the
+    stretch it was fitted to (in full from one cell: ``_DRIFT``), which is what the raster
+    can resolve.
+
+    *Roof slopes* add the positive part of the downwind slope of the roof: a least-squares
+    plane through the 3 × 3 pixels of the same roof around each building pixel, where it is
+    at least ``roof_min_slope`` steep (the noise of the points' heights on a flat roof would
+    otherwise add a few per cent).
+
+    Each piece belongs to the cell of its edge's higher pixel and each roof pixel to its own
+    cell, so a wall on a cell (or tile) boundary is counted exactly once. Every step is local
+    (an edge's line depends on the chain within :func:`workers.walls.reach` cells of it, and
+    the roof planes on one pixel around): a tile computed with :func:`buffer_cells_needed`
+    cells of buffer equals the same area computed as part of a larger one.
+
+    The wall area index uses the same pieces: Σ Δh·c·L / A, the fitted walls' true length
+    times their height.
     """
     h = np.asarray(building_height, dtype=np.float64)
     if h.ndim != 2 or h.shape[0] != h.shape[1]:
