@@ -244,7 +244,7 @@ def _warm_if_cold(scheduler) -> None:
     """Compile the kernels here, once, before a LocalCluster's workers would each compile them."""
     if scheduler is not None:
         return
-    from .warmup import cache_is_warm, warm
+    from .warmup import cache_is_warm, cache_where, warm
 
     if cache_is_warm():
         return
@@ -253,7 +253,7 @@ def _warm_if_cold(scheduler) -> None:
     t0 = time.perf_counter()
     rep = warm(announce=lambda text: _err(f"{text}..."))
     if rep.compiled:
-        _err(f"kernels compiled in {time.perf_counter() - t0:.0f} s and cached in {rep.cache_dir}")
+        _err(f"kernels compiled in {time.perf_counter() - t0:.0f} s and cached in {cache_where()}")
 
 
 def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=None, from_inputs=False):

@@ -55,7 +55,7 @@ def run_demo(out: str | None = None, seed: int = 0, n_workers: int | None = None
     from .cmd_run import execute, print_report, spec_from_inputs
     from .export import quicklook
 
-    from .warmup import cache_is_warm, warm
+    from .warmup import cache_is_warm, cache_where, warm
 
     work = Path(out) if out else Path(tempfile.mkdtemp(prefix="pointmill-demo-"))
     work.mkdir(parents=True, exist_ok=True)
@@ -64,7 +64,7 @@ def run_demo(out: str | None = None, seed: int = 0, n_workers: int | None = None
         tw = time.perf_counter()
         rep = warm(announce=lambda text: print(f"{text}...", flush=True))
         if rep.compiled:
-            print(f"kernels compiled in {time.perf_counter() - tw:.1f} s and cached in {rep.cache_dir}")
+            print(f"kernels compiled in {time.perf_counter() - tw:.1f} s and cached in {cache_where()}")
     t0 = time.perf_counter()
     scene, paths = demo_city(work / "tiles", seed=seed)
     n_points = 0

@@ -97,6 +97,14 @@ def cache_dir() -> str:
     return str(p.parent) if p else "?"
 
 
+def cache_where() -> str:
+    """Where numba keeps the cached kernels, in words."""
+    import os
+
+    d = os.environ.get("NUMBA_CACHE_DIR")
+    return d if d else "the __pycache__ folders beside pointmill's modules"
+
+
 def cache_is_warm() -> bool:
     """True when a warm-up ran for this code, numba and CPU, and every kernel it cached is still cached.
 

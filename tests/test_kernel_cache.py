@@ -74,6 +74,7 @@ def test_pointmill_run_warms_a_cold_cache_before_starting_its_workers(monkeypatc
 
     monkeypatch.setattr(warmup, "cache_is_warm", lambda: False)
     monkeypatch.setattr(warmup, "warm", fake_warm)
+    monkeypatch.setenv("NUMBA_CACHE_DIR", "/cache")
     cmd_run._warm_if_cold("tcp://elsewhere:8786")
     assert calls == [] and capsys.readouterr().err == ""
     cmd_run._warm_if_cold(None)
