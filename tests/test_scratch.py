@@ -70,6 +70,13 @@ def test_blocks_hold_exactly_what_a_direct_read_gives(city, tmp_path):
     key = res["windows"][0]
     scratch.drop_block(res, key)
     assert not (tmp_path / res["dir"] / f"{key}.pts").exists()
+    # a retried chunk whose blocks an earlier attempt dropped (written, then its worker died) reads
+    # the file itself: the same points, and the file is not taken for unreadable
+    t = next(t for t in tasks if t.key == "_".join(key.split("_")[:3]))
+    direct, _ = read_chunk(t, ctx.crs_wkt, transforms=ctx.transforms, cache=None)
+    again, s3 = read_chunk(t, ctx.crs_wkt, transforms=ctx.transforms, cache=None, bins=bins)
+    assert s3["skipped"] == [] and s3["points_read"] > 0
+    assert np.array_equal(direct.x, again.x) and np.array_equal(direct.z, again.z)
 
 
 def test_a_file_that_cannot_be_binned_is_reported_not_raised(city, tmp_path):

@@ -191,18 +191,22 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
         binned = bins.get(ref.id) if bins else None
         if binned is not None and binned.get("ok") and wkey not in binned.get("windows", ()):
             binned = None  # binned for other windows only (e.g. this chunk was thought done): read it here
+        if binned is not None and not binned.get("ok"):
+            stats["skipped"].append((ref.path, binned.get("error") or "its bin task failed"))
+            continue
+        pts = None
         if binned is not None:
-            if not binned.get("ok"):
-                stats["skipped"].append((ref.path, binned.get("error") or "its bin task failed"))
-                continue
             try:
                 pts = read_block(binned, wkey, ref.path)
             except UnreadableFileError as exc:
-                stats["skipped"].append((ref.path, str(exc)))
-                continue
-            stats["from_scratch"] += len(pts)
-            pts.lost = dict(binned.get("lost") or {})
-        else:
+                # the block is a cache of the file's points, not the file: gone (an earlier attempt of
+                # this chunk dropped it after writing, then its worker died) or short, it is read again
+                log.info("%s: read directly (%s)", ref.path, exc)
+                pts = None
+            else:
+                stats["from_scratch"] += len(pts)
+                pts.lost = dict(binned.get("lost") or {})
+        if pts is None:
             try:
                 pts, n_read = read_file_points(ref, bounds, mosaic_crs, plan, cache=cache, sources=sources)
             except UnreadableFileError as exc:
