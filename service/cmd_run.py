@@ -195,6 +195,10 @@ def _cluster(scheduler, n_workers, opts=None):
     with contextlib.ExitStack() as cleanup:
         with _sigint(signal.SIG_IGN):  # inherited by the worker processes started now
             client = connect(cleanup, scheduler, opts.pop("n_workers", n_workers), **opts)
+        if logging.getLogger().getEffectiveLevel() > logging.INFO:
+            # a lost scheduler makes tornado log the client's broken callbacks as tracebacks before the
+            # job's own one-line error says what happened (-v shows them)
+            logging.getLogger("tornado.application").setLevel(logging.CRITICAL)
         if scheduler is None and logging.getLogger().getEffectiveLevel() > logging.INFO:
             try:  # our own workers: a chunk cancelled by Ctrl-C is not worth a warning (-v shows it)
                 client.run(_quiet_worker_logs)
