@@ -87,7 +87,7 @@ def nodata(a, k):
 
 @pytest.mark.xfail(strict=False, reason=(
     "known defect, about 1 run in 2: when the disk is too full for the first layer of a tile, the "
-    "tile's layers are written concurrently and a write still in flight can land after the rollback, "
+    "tile's layers are written concurrently, and (not yet diagnosed) a write still in flight likely lands after the rollback, "
     "leaving one layer of the failed tile with data; the real-tmpfs test (test_broken_inputs) and a "
     "resume recompute it, but the rollback must wait for every write of the batch"))
 def test_a_failed_write_leaves_every_layer_of_the_tile_at_nodata(tmp_path, full_disk):
