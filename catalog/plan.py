@@ -386,7 +386,7 @@ def catalog_extent(catalog: Catalog, crs: str, exclude=()) -> tuple[float, float
             first = next(iter(why.values()), "")
             raise CatalogError(f"every usable file of {catalog.path} ({len(exclude)}) lies far outside the area "
                                f"of use of {crs}" + (f" ({first})" if first else "") + "; choose the mosaic CRS "
-                               f"(--crs, crs = ...) or check the files' CRS tags")
+                               "(--crs, crs = ...) or check the files' CRS tags")
         raise CatalogError(f"catalogue {catalog.path} holds no usable file")
     boxes = file_boxes_in(records, crs)
     boxes = boxes[np.isfinite(boxes).all(axis=1)]

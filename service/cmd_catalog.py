@@ -115,7 +115,7 @@ def cmd_info(args) -> int:
             print(line)
         scans = cat.scans()
         if scans:
-            print(f"scans (id, finished, files added / changed / removed / unchanged / quarantined, what was scanned):")
+            print("scans (id, finished, files added / changed / removed / unchanged / quarantined, what was scanned):")
         for sc in scans:
             when = dt.datetime.fromtimestamp(sc["finished"] or sc["started"]).strftime("%Y-%m-%d %H:%M:%S")
             roots = ", ".join(json.loads(sc["roots"] or "[]"))

@@ -26,7 +26,6 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from pointmill.catalog.errors import OptionError, PointmillError
 
-from .machine import JobState
 
 log = logging.getLogger(__name__)
 

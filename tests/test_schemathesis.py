@@ -37,7 +37,6 @@ def live(tmp_path_factory):
     from pointmill.catalog.scan import scan
     from pointmill.service.api import create_app
     from pointmill.service.auth import hash_token
-    from pointmill.service.config import load_settings
     from pointmill.service.schedules import ScheduleSpec
     from pointmill.service.server import Service
     from pointmill.service.store import MemoryStore

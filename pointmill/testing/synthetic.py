@@ -752,7 +752,6 @@ def _urban_objects(rng, bounds, kind):
     tgt_hi = np.array([70.0, 32.0, 18.0, 1e9])[btype]
     target = np.column_stack([rng.uniform(tgt_lo, tgt_hi), rng.uniform(tgt_lo, tgt_hi)])
     parts = []
-    yard = []
     specs = {  # setback, p_rot, eave range, p_gabled
         0: (4.0, 0.15, (10.0, 40.0), 0.0),
         1: (3.0, 0.25, (5.0, 25.0), 0.3),
