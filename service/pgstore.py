@@ -1,4 +1,5 @@
-"""The PostgreSQL backend of :class:`service.store.Store` (psycopg 3). All of its SQL is here.
+"""The PostgreSQL backend of :class:`service.store.Store` (psycopg 3). All of its SQL is here;
+the logic is :class:`service.sqlbase.SQLStore`'s.
 
 Selected by a URL: ``store = "postgresql://user:password@host:5432/db"`` (or ``postgres://``;
 libpq's parameters and environment variables, ``PGPASSWORD`` included, apply). Several
@@ -12,17 +13,11 @@ dropped it (a restart of PostgreSQL fails the calls in flight, not the service).
 """
 from __future__ import annotations
 
-import json
-import threading
-import time
 from contextlib import contextmanager
-from typing import Iterable, Sequence
 
-from .errors import JobNotFoundError, JobStateError, OutputBusyError
-from .machine import ChunkState, JobState
-from .store import TRANSITIONS, ChunkRecord, JobRecord, Ledger, Store, new_job_id, normalise_output
-
-SCHEMA_VERSION = 1
+from .sqlbase import CHUNK_COLS as _CHUNK_COLS
+from .sqlbase import JOB_COLS as _JOB_COLS
+from .sqlbase import SQLLedger, SQLStore
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (
@@ -65,10 +60,6 @@ CREATE TABLE IF NOT EXISTS chunks (
     PRIMARY KEY (job_id, key)
 );
 """
-
-_JOB_COLS = ("id, spec, state, output, name, created_at, started_at, finished_at, progress, error, report, "
-             "cancel_requested, schedule, owner, runs")
-_CHUNK_COLS = "key, state, attempts, worker, fingerprint, points, seconds, timings, error, updated_at"
 
 _SQL = {
     "lock_schema": "SELECT pg_advisory_xact_lock(7079021)",  # one CREATE at a time across services
@@ -113,50 +104,27 @@ _SQL = {
 }
 
 
-def _text(v):
-    """PostgreSQL text cannot hold NUL; no value pointmill stores means one."""
-    return v.replace("\x00", "\ufffd") if isinstance(v, str) else v
+class PostgresStore(SQLStore):
+    SQL = _SQL
+    IN_BATCH = 5000
+    NO_LIMIT = None
 
-
-def _job(row) -> JobRecord:
-    (jid, spec, state, output, name, created, started, finished, progress, error, report, cancel, schedule,
-     owner, runs) = row
-    return JobRecord(id=jid, spec=json.loads(spec), state=JobState(state), output=output, name=name,
-                     created_at=created, started_at=started, finished_at=finished, progress=json.loads(progress),
-                     error=error, report=json.loads(report) if report else None, cancel_requested=bool(cancel),
-                     schedule=schedule, owner=owner, runs=runs)
-
-
-def _chunk(row) -> ChunkRecord:
-    key, state, attempts, worker, fp, points, seconds, timings, error, updated = row
-    return ChunkRecord(key=key, state=ChunkState(state), attempts=attempts, worker=worker, fingerprint=fp,
-                       points=points, seconds=seconds, timings=json.loads(timings or "{}"), error=error,
-                       updated_at=updated)
-
-
-class PostgresStore(Store):
     def __init__(self, url: str, *, connect_timeout: float = 10.0):
         try:
             import psycopg
         except ImportError:
             raise RuntimeError("store = 'postgresql://...' needs psycopg: pip install 'pointmill[postgres]'") from None
 
+        super().__init__()
         self._psycopg = psycopg
+        self.unique_violation = psycopg.errors.UniqueViolation
         self.url = url
+        self.where = self._safe_url()
         self.connect_timeout = connect_timeout
-        self._local = threading.local()
-        self._all: list = []
-        self._lock = threading.Lock()
         with self._tx() as cur:
             cur.execute(_SQL["lock_schema"])
             cur.execute(SCHEMA)
-            cur.execute(_SQL["get_meta"], ("schema_version",))
-            row = cur.fetchone()
-            if row is None:
-                cur.execute(_SQL["set_meta"], ("schema_version", str(SCHEMA_VERSION)))
-            elif int(row[0]) > SCHEMA_VERSION:
-                raise RuntimeError(f"{self._safe_url()} has schema version {row[0]}; this pointmill knows "
-                                   f"{SCHEMA_VERSION}")
+            self._check_schema(cur)
 
     def _safe_url(self) -> str:
         from urllib.parse import urlsplit
@@ -165,18 +133,18 @@ class PostgresStore(Store):
         host = u.hostname or ""
         return f"{u.scheme}://{u.username + '@' if u.username else ''}{host}{':' + str(u.port) if u.port else ''}{u.path}"
 
+    @staticmethod
+    def text(value):
+        """PostgreSQL text cannot hold NUL; no value pointmill stores means one."""
+        return value.replace("\x00", "\ufffd") if isinstance(value, str) else value
+
     # -- connections ----------------------------------------------------------------------
-    def _con(self):
-        con = getattr(self._local, "con", None)
-        if con is not None and (con.closed or con.broken):
-            con = None
-        if con is None:
-            con = self._psycopg.connect(self.url, autocommit=True, connect_timeout=int(self.connect_timeout),
-                                        application_name="pointmill")
-            self._local.con = con
-            with self._lock:
-                self._all.append(con)
-        return con
+    def _connect(self):
+        return self._psycopg.connect(self.url, autocommit=True, connect_timeout=int(self.connect_timeout),
+                                     application_name="pointmill")
+
+    def _dead(self, con) -> bool:
+        return con.closed or con.broken  # opened anew once the server dropped it
 
     @contextmanager
     def _tx(self):
@@ -185,168 +153,8 @@ class PostgresStore(Store):
         with con.transaction(), con.cursor() as cur:
             yield cur
 
-    def _query(self, sql: str, params=(), one: bool = False):
-        with self._tx() as cur:
-            cur.execute(sql, params)
-            return cur.fetchone() if one else cur.fetchall()
-
-    def close(self):
-        with self._lock:
-            for con in self._all:
-                try:
-                    con.close()
-                except Exception:  # noqa: BLE001 - closing anyway
-                    pass
-            self._all.clear()
-        self._local = threading.local()
-
-    # -- jobs -------------------------------------------------------------------------------
-    def create_job(self, spec, *, output, name=None, schedule=None, owner=None):
-        output = normalise_output(output)
-        jid = new_job_id()
-        try:
-            with self._tx() as cur:
-                cur.execute(_SQL["active_for_output"], (output,))
-                other = cur.fetchone()
-                if other is not None:
-                    raise OutputBusyError(output, other[0])
-                cur.execute(_SQL["insert_job"], (jid, json.dumps(spec), _text(output), _text(name), time.time(),
-                                                 _text(schedule), _text(owner)))
-        except self._psycopg.errors.UniqueViolation:  # a concurrent writer won the race
-            other = self._query(_SQL["active_for_output"], (output,), one=True)
-            raise OutputBusyError(output, other[0] if other else "?") from None
-        return self.get_job(jid)
-
-    def get_job(self, job_id):
-        if not isinstance(job_id, str) or "\x00" in job_id:
-            raise JobNotFoundError(str(job_id))
-        row = self._query(_SQL["get_job"], (job_id,), one=True)
-        if row is None:
-            raise JobNotFoundError(job_id)
-        return _job(row)
-
-    def list_jobs(self, states: Iterable[JobState] | None = None, limit=100):
-        if states is None:
-            rows = self._query(_SQL["list_jobs"], (int(limit),))
-        else:
-            vals = [JobState(s).value for s in states]
-            if not vals:
-                return []
-            rows = self._query(_SQL["list_jobs_in"], (vals, int(limit)))
-        return [_job(r) for r in rows]
-
-    def claim(self, job_id=None):
-        if job_id is not None and "\x00" in job_id:
-            raise JobNotFoundError(job_id)
-        with self._tx() as cur:
-            if job_id is None:
-                cur.execute(_SQL["oldest_queued"])
-                row = cur.fetchone()
-                if row is None:
-                    return None
-                job_id = row[0]
-            cur.execute(_SQL["get_job_for_update"], (job_id,))
-            row = cur.fetchone()
-            if row is None:
-                raise JobNotFoundError(job_id)
-            if JobState(row[2]).terminal:
-                return None
-            cur.execute(_SQL["claim"], (time.time(), job_id))
-        return self.get_job(job_id)
-
-    def set_state(self, job_id, state, *, error=None, report=None):
-        state = JobState(state)
-        try:
-            with self._tx() as cur:
-                cur.execute(_SQL["get_job_for_update"], (job_id,))
-                row = cur.fetchone()
-                if row is None:
-                    raise JobNotFoundError(job_id)
-                cur_state = JobState(row[2])
-                if state is not cur_state and state not in TRANSITIONS.get(cur_state, set()):
-                    raise JobStateError(f"job {job_id} is {cur_state.value}; it cannot become {state.value}")
-                cur.execute(_SQL["set_state"], (state.value, _text(error),
-                                                json.dumps(report) if report is not None else None,
-                                                state.terminal, time.time(), job_id))
-        except self._psycopg.errors.UniqueViolation:  # back to queued while another job took the output
-            out = self.get_job(job_id).output
-            other = self._query(_SQL["active_for_output"], (out,), one=True)
-            raise OutputBusyError(out, other[0] if other else "?") from None
-        return self.get_job(job_id)
-
-    def set_progress(self, job_id, progress):
-        with self._tx() as cur:
-            cur.execute(_SQL["set_progress"], (json.dumps(progress), job_id))
-
-    def request_cancel(self, job_id):
-        if "\x00" in job_id:
-            raise JobNotFoundError(job_id)
-        with self._tx() as cur:
-            cur.execute(_SQL["get_job_for_update"], (job_id,))
-            row = cur.fetchone()
-            if row is None:
-                raise JobNotFoundError(job_id)
-            state = JobState(row[2])
-            if state.terminal:
-                raise JobStateError(f"job {job_id} is already {state.value}")
-            if state is JobState.QUEUED:
-                cur.execute(_SQL["cancel_queued"], (time.time(), job_id))
-            else:
-                cur.execute(_SQL["flag_cancel"], (job_id,))
-        return self.get_job(job_id)
-
-    def ledger(self, job_id):
-        if "\x00" in job_id or self._query(_SQL["job_exists"], (job_id,), one=True) is None:
-            raise JobNotFoundError(job_id)
-        return PostgresLedger(self, job_id)
-
-    def get_meta(self, key):
-        row = self._query(_SQL["get_meta"], (_text(key),), one=True)
-        return None if row is None else row[0]
-
-    def set_meta(self, key, value):
-        with self._tx() as cur:
-            cur.execute(_SQL["set_meta"], (_text(key), _text(value)))
+    def _in_list(self, key, values):
+        return self.SQL[key], (list(values),)
 
 
-class PostgresLedger(Ledger):
-    def __init__(self, store: PostgresStore, job_id: str):
-        self.store = store
-        self.job_id = job_id
-
-    def lookup(self, keys: Sequence[str]):
-        keys = [_text(k) for k in keys]
-        out: dict[str, ChunkRecord] = {}
-        for i in range(0, len(keys), 5000):
-            for row in self.store._query(_SQL["chunk_lookup"], (self.job_id, keys[i:i + 5000])):
-                rec = _chunk(row)
-                out[rec.key] = rec
-        return out
-
-    def start(self, key, fingerprint):
-        with self.store._tx() as cur:
-            cur.execute(_SQL["chunk_start"], (self.job_id, _text(key), _text(fingerprint), time.time()))
-            (attempts,) = cur.fetchone()
-        return attempts
-
-    def finish(self, key, state, *, worker=None, points=0, seconds=None, timings=None, error=None):
-        with self.store._tx() as cur:
-            cur.execute(_SQL["chunk_finish"], (self.job_id, _text(key), ChunkState(state).value, _text(worker),
-                                               int(points), seconds, json.dumps(timings or {}), _text(error),
-                                               time.time()))
-
-    def mark(self, key, state, error=None):
-        with self.store._tx() as cur:
-            cur.execute(_SQL["chunk_mark"], (self.job_id, _text(key), ChunkState(state).value, _text(error),
-                                             time.time()))
-
-    def counts(self):
-        return {state: n for state, n in self.store._query(_SQL["chunk_counts"], (self.job_id,))}
-
-    def chunks(self, state=None, limit=None):
-        lim = None if limit is None else int(limit)
-        if state is None:
-            rows = self.store._query(_SQL["chunks_all"], (self.job_id, lim))
-        else:
-            rows = self.store._query(_SQL["chunks_state"], (self.job_id, ChunkState(state).value, lim))
-        return [_chunk(r) for r in rows]
+PostgresLedger = SQLLedger

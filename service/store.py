@@ -1,6 +1,7 @@
 """The durable store of jobs and of each job's per-chunk ledger: the interface, its records,
 and an in-memory double for unit tests. The SQLite backend lives in :mod:`service.sqlstore`,
-the PostgreSQL one in :mod:`service.pgstore` (each holds all of its SQL).
+the PostgreSQL one in :mod:`service.pgstore` (each holds all of its SQL); their shared
+logic is :mod:`service.sqlbase`.
 
 A job is ``queued`` → ``running`` → one of ``succeeded``, ``succeeded_with_warnings`` (every
 tile written, some input points left out: see the report's ``lost_files``), ``partial``,

@@ -120,6 +120,18 @@ def pytest_runtest_protocol(item, nextitem):
 
 
 @pytest.hookimpl(hookwrapper=True)
+def pytest_fixture_setup(fixturedef, request):
+    """A module or session fixture's teardown (a server stopped) runs inside whichever test happens
+    to be the last to use it: it is the fixture's cost, not that test's, so the check pauses for it."""
+    yield
+    if fixturedef.scope != "function":
+        def pause():
+            _state["item"] = None
+
+        fixturedef.addfinalizer(pause)  # finalizers run last-in first-out: this one just before its teardown
+
+
+@pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     outcome = yield
     _durations[item.nodeid] = _durations.get(item.nodeid, 0.0) + call.duration
