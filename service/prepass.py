@@ -8,6 +8,10 @@ them as it passes the context) and reads its blocks. Bins are submitted only whi
 blocks waiting to be read stay within ``budget`` bytes; beyond it, files are read directly
 by their chunks, as without a scratch store. The store lives beside the output (every worker
 reaches it, as it reaches the mosaic) and is removed when the job ends.
+
+With a noise stage, each tile also gets one *noise task* (:mod:`workers.noise_prepass`), the
+first time a chunk whose buffer meets the tile is submitted: it classifies the tile's points
+with the noise stage's own reach, and every chunk reading them takes their verdicts.
 """
 from __future__ import annotations
 
@@ -53,7 +57,11 @@ class Prepass:
         self.root.mkdir(parents=True, exist_ok=False)
         free = shutil.disk_usage(self.root).free
         self.budget = float(budget if budget is not None else min(DEFAULT_BUDGET, 0.5 * free))
-        self.record_bytes = RECORD.itemsize
+        self.noise = self.ctx.stage("noise") if hasattr(self.ctx, "stage") else None
+        self.record_bytes = RECORD.itemsize + (8 if self.noise is not None else 0)  # + the .idx positions
+        self.noise_futures: dict[str, object] = {}  # tile key -> noise task future
+        self._tasks = None  # (ti, tj) -> ChunkTask, built when first needed
+        self.noise_tasks = 0
         self.index = {r.id: i for i, r in enumerate(self.plan.records)}
         self.futures: dict[int, object] = {}  # file id -> bin future
         self.remaining: dict[int, int] = {}  # file id -> chunks still to read its blocks
@@ -64,7 +72,42 @@ class Prepass:
         self.bytes_binned = 0.0
 
     def inputs(self, task) -> dict:
-        """{file id: bin future} for the files of ``task`` read from the store (binning them now if needed)."""
+        """{file id: bin future} for the files of ``task`` read from the store (binning them now if
+        needed) and, with a noise stage, ``"noise"``: the futures of the noise tasks of the tiles its
+        buffer meets."""
+        out = self._file_inputs(task)
+        if out and self.noise is not None and getattr(task, "split", 1) == 1:
+            out["noise"] = self._noise_inputs(task)
+        return out
+
+    def _noise_inputs(self, task) -> list:
+        import math
+
+        from pointmill.workers.noise_prepass import run_noise_tile
+
+        if self._tasks is None:
+            self._tasks = {(t.ti, t.tj): t for t in self.plan.tasks()}
+        n = math.ceil(self.plan.buffer / self.plan.layout.grid.tile - 1e-9)
+        near = [self._tasks.get((task.ti + di, task.tj + dj)) for dj in range(-n, n + 1) for di in range(-n, n + 1)]
+        near = [t for t in near if t is not None and t.split == 1]
+        fresh = [t for t in near if t.key not in self.noise_futures]
+        done = self._complete({t.key for t in fresh} - {task.key})
+        out = []
+        for t in near:
+            fut = self.noise_futures.get(t.key)
+            if fut is None and t.key not in done:
+                bins = self._file_inputs(t)
+                if not bins:
+                    continue
+                fut = self.noise_futures[t.key] = self.client.submit(
+                    run_noise_tile, t, self.ctx, str(self.root), bins=bins,
+                    key=f"pointmill-noise-{self.token}-{t.key}", pure=False, retries=0)
+                self.noise_tasks += 1
+            if fut is not None and getattr(fut, "status", None) != "error":
+                out.append(fut)
+        return out
+
+    def _file_inputs(self, task) -> dict:
         out = {}
         for ref in task.files:
             fid = ref.id
@@ -101,7 +144,8 @@ class Prepass:
                      self.pending_bytes / 2**20, ref.path)
             return False
         self.futures[ref.id] = self.client.submit(
-            run_bin, BinTask(ref, tuple(windows), str(self.root)), self.ctx.crs_wkt, self.ctx.transforms,
+            run_bin, BinTask(ref, tuple(windows), str(self.root), index=self.noise is not None), self.ctx.crs_wkt,
+            self.ctx.transforms,
             key=f"pointmill-bin-{self.token}-{ref.id}", pure=False, retries=0)
         self.remaining[ref.id] = len(chunks)
         self.share[ref.id] = est / max(1, len(chunks))
@@ -143,11 +187,12 @@ class Prepass:
                 self.remaining.pop(fid)
 
     def summary(self) -> dict:
-        return {"files_binned": self.binned, "files_read_directly": len(self.direct),
+        return {"files_binned": self.binned, "files_read_directly": len(self.direct), "noise_tasks": self.noise_tasks,
                 "bytes_binned_estimate": int(self.bytes_binned), "budget_bytes": int(self.budget)}
 
     def close(self) -> None:
         self.futures.clear()
+        self.noise_futures.clear()
         shutil.rmtree(self.root, ignore_errors=True)
 
 

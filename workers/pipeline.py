@@ -114,17 +114,19 @@ def _run_stages(chunk: PointChunk, layers: dict, ctx: JobContext, win, which, ti
     return chunk, layers
 
 
-def process_points(chunk: PointChunk, ctx: JobContext) -> ChunkProducts:
+def process_points(chunk: PointChunk, ctx: JobContext, skip: tuple[str, ...] = ()) -> ChunkProducts:
     """Every stage between reading and writing, on an in-memory chunk (pure: no I/O).
 
     The stages run in the job's order, each given the chunk's window with how far beyond
     the tile its inputs are final and how far later stages need its results
     (:func:`workers.stages.stage_windows`): the ground filter sees the points within
     ``buffer − noise reach`` of the tile, the DTM covers the tile plus what morphology needs.
+    The stages of types ``skip`` are left out (their work is already in ``chunk``).
     """
     t: dict[str, float] = {}
     win = replace(ctx.window, origin=tuple(chunk.origin))
-    chunk, layers = _run_stages(chunk, {}, ctx, win, range(len(ctx.stages)), t)
+    which = [i for i, s in enumerate(ctx.stages) if s.type not in skip]
+    chunk, layers = _run_stages(chunk, {}, ctx, win, which, t)
     return ChunkProducts(chunk, layers, t)
 
 
@@ -181,13 +183,19 @@ def run_chunk(task: ChunkTask, ctx: JobContext, bins: dict | None = None, skip: 
     try:
         stage_event("read")
         if len(windows) == 1:
-            chunk, st = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms, bins=bins, skip=skip)
+            # the noise tasks' verdicts (workers.noise_prepass), when the scratch store ran them
+            pre = (bins or {}).get("noise") if ctx.stage("noise") is not None else None
+            chunk, st = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms, bins=bins, skip=skip,
+                                   positions=pre is not None)
             timings["read"] = time.perf_counter() - t0
             _merge_stats(stats, skipped, st)
             stage_event("read", points=int(stats["points_read"]), done=True)
             n_tile = int(chunk.in_tile().sum()) if len(chunk) else 0
             if len(chunk):
-                prod = process_points(chunk, ctx)
+                done = ()
+                if pre is not None:
+                    chunk, done = _noise_from_prepass(chunk, st["positions"], pre, ctx, task.key, timings)
+                prod = process_points(chunk, ctx, skip=done)
                 layers = prod.layers
                 timings.update(prod.timings)
             else:
@@ -218,6 +226,21 @@ def run_chunk(task: ChunkTask, ctx: JobContext, bins: dict | None = None, skip: 
         worker=f"{socket.gethostname()}:{os.getpid()}", transforms=stats["transforms"],
         skipped_files=list(skipped.items()), lost=_unique_lost(stats["lost"]),
     )
+
+
+def _noise_from_prepass(chunk, positions, results, ctx: JobContext, key: str, timings: dict):
+    """The noise stage's classes from the noise tasks (and for the points they did not cover, run
+    here): (chunk, the stage types done). This tile's own task's seconds count as its noise and read."""
+    from .noise_prepass import apply_noise
+
+    stage_event("noise")
+    tic = time.perf_counter()
+    chunk, _ = apply_noise(chunk, positions, results, ctx.stage("noise"))
+    own = next((r for r in results if isinstance(r, dict) and r.get("tile") == key), None) or {}
+    _add(timings, "noise", time.perf_counter() - tic + float(own.get("seconds", 0.0)) -
+         float(own.get("read_seconds", 0.0)))
+    _add(timings, "read", float(own.get("read_seconds", 0.0)))
+    return chunk, ("noise",)
 
 
 def _product_warnings(ctx: JobContext, tiles: dict, n_tile: int) -> list[str]:

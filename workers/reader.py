@@ -19,7 +19,7 @@ from pointmill.errors import CRSError, UnreadableFileError
 
 from .chunk import PointChunk
 from .las import LasSource
-from .scratch import read_block
+from .scratch import read_block, read_positions
 from .source import FIELDS, LOST_KINDS, FilePoints, PointSource, in_box
 
 log = logging.getLogger(__name__)
@@ -160,7 +160,7 @@ def lost_entries(path: str, lost: dict) -> list[dict]:
 
 
 def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: FileCache | None = CACHE,
-               sources=None, bins=None, window=None, skip=None) -> tuple[PointChunk, dict]:
+               sources=None, bins=None, window=None, skip=None, positions: bool = False) -> tuple[PointChunk, dict]:
     """Every point of ``task``'s buffered box from all its files, as a local-coordinate :class:`PointChunk`.
 
     ``transforms`` maps each source CRS (a file's ``crs_wkt``) to the plan chosen for it when
@@ -173,6 +173,8 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
     whose points cannot be transformed raises :class:`CRSError` naming it. Returns the chunk and
     read statistics (points read, per-file operation applied, skipped files, ``lost``: one entry
     per file whose decoded points were partly left out, :data:`~workers.source.LOST_KINDS`).
+    With ``positions``, the statistics' ``positions`` is (file id, position in the file) per point
+    of the chunk (int64 arrays, −1 for points not read from a block that records them).
     """
     if window is None:
         bounds, tile_bounds, wkey = task.bounds, task.tile_bounds, task.key
@@ -181,6 +183,7 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
     ox, oy = tile_bounds[0], tile_bounds[1]
     plans = dict(transforms or {})
     parts = []
+    ids = []  # with positions: per part, (file id, positions or None)
     stats = {"points_read": 0, "transforms": {}, "skipped": [], "from_scratch": 0, "lost": []}
     skip = skip or {}
     for ref in task.files:
@@ -195,9 +198,12 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
             stats["skipped"].append((ref.path, binned.get("error") or "its bin task failed"))
             continue
         pts = None
+        pos = None
         if binned is not None:
             try:
                 pts = read_block(binned, wkey, ref.path)
+                if positions:
+                    pos = read_positions(binned, wkey, len(pts))
             except UnreadableFileError as exc:
                 # the block is a cache of the file's points, not the file: gone (an earlier attempt of
                 # this chunk dropped it after writing, then its worker died) or short, it is read again
@@ -219,6 +225,17 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
             stats["lost"].extend(lost_entries(ref.path, pts.lost))
         if pts is not None and len(pts):
             parts.append(pts)
+            ids.append((ref.id, pos))
+    if positions:
+        n_all = sum(len(p) for p in parts)
+        fid, fpos = np.full(n_all, -1, np.int64), np.full(n_all, -1, np.int64)
+        at = 0
+        for p, (i, pos) in zip(parts, ids):
+            if pos is not None:
+                fid[at:at + len(p)] = i
+                fpos[at:at + len(p)] = pos
+            at += len(p)
+        stats["positions"] = (fid, fpos)
     if not parts:
         return PointChunk.empty((ox, oy), bounds, tile_bounds, mosaic_crs), stats
     cat = {f: np.concatenate([getattr(p, f) for p in parts]) if len(parts) > 1 else getattr(parts[0], f)

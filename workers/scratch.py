@@ -4,7 +4,9 @@ A file that feeds several chunks (or sub-windows) is decoded by one *bin* task
 (:func:`bin_file`), which streams it, keeps exactly the points each window's reader would
 select (the same withheld/noise drop, the same box tests in the same float arithmetic, the
 planned transformation applied once), and appends them, in file order, to one block per
-window: raw little-endian records of :data:`RECORD` (27 bytes a point). A chunk then reads its
+window: raw little-endian records of :data:`RECORD` (27 bytes a point) and, for a job with a noise
+pre-pass (:mod:`workers.noise_prepass`), each point's position in the file's decoded stream
+(``.idx``, int64: what identifies a point across windows). A chunk then reads its
 blocks (:func:`read_block`) instead of decoding the file again, so the points it gets, and their
 order, are those a direct read gives. A chunk removes its blocks once its tile is written; the
 driver removes the store when the job ends.
@@ -35,6 +37,7 @@ class BinTask:
     ref: object  # catalog.plan.FileRef
     windows: tuple
     root: str  # the job's scratch folder
+    index: bool = False  # also write each point's position in the file (``.idx`` beside each block)
 
     @property
     def key(self) -> str:
@@ -107,6 +110,8 @@ def bin_file(task: BinTask, mosaic_crs: str, transforms=(), sources=None) -> dic
     n_read = 0
     lost: dict = {}
     files = [None] * len(keys)
+    ifiles = [None] * len(keys)
+    base = 0  # position in the file's decoded stream of the current part's first point
     try:
         source = source_for(ref, sources)
         for part, n in source.parts(ref.path, None):
@@ -115,6 +120,8 @@ def bin_file(task: BinTask, mosaic_crs: str, transforms=(), sources=None) -> dic
                 lost[k] = lost.get(k, 0) + int(c)
             if not len(part):
                 continue
+            part_base, base = base, base + len(part)
+            kept = None  # positions in the part of the points kept (None: all)
             nx, ny = part.x, part.y
             x, y, z = nx, ny, part.z
             if plan is not None:
@@ -125,6 +132,7 @@ def bin_file(task: BinTask, mosaic_crs: str, transforms=(), sources=None) -> dic
                     near |= (nx >= b[0]) & (nx <= b[2]) & (ny >= b[1]) & (ny <= b[3])
                 if not near.any():
                     continue
+                kept = np.nonzero(near)[0]
                 part = part.select(near)
                 nx, ny = part.x.copy(), part.y.copy()
                 x, y, z = apply_transform(plan, part.x, part.y, part.z)
@@ -139,22 +147,31 @@ def bin_file(task: BinTask, mosaic_crs: str, transforms=(), sources=None) -> dic
                 if files[w] is None:
                     files[w] = open(os.path.join(folder, _block_name(keys[w])), "wb")
                 files[w].write(rec.tobytes())
+                if task.index:
+                    if ifiles[w] is None:
+                        ifiles[w] = open(os.path.join(folder, _index_name(keys[w])), "wb")
+                    pos = (sel if kept is None else kept[sel]).astype("<i8") + part_base
+                    ifiles[w].write(pos.tobytes())
                 counts[w] += len(sel)
     except BaseException:
-        for f in files:
+        for f in files + ifiles:
             if f is not None:
                 f.close()
         shutil.rmtree(folder, ignore_errors=True)
         raise
-    for f in files:
+    for f in files + ifiles:
         if f is not None:
             f.close()
-    return {"ok": True, "dir": folder, "windows": keys, "counts": {k: int(c) for k, c in zip(keys, counts) if c},
+    return {"ok": True, "dir": folder, "windows": keys, "index": bool(task.index), "counts": {k: int(c) for k, c in zip(keys, counts) if c},
             "points_read": int(n_read), "lost": lost, "seconds": time.perf_counter() - t0}
 
 
 def _block_name(key: str) -> str:
     return f"{key}.pts"
+
+
+def _index_name(key: str) -> str:
+    return f"{key}.idx"
 
 
 def run_bin(task: BinTask, mosaic_crs: str, transforms=()) -> dict:
@@ -182,13 +199,28 @@ def read_block(result: dict, key: str, path: str) -> FilePoints:
     return FilePoints(*(np.ascontiguousarray(rec[f]) for f in FIELDS))
 
 
+def read_positions(result: dict, key: str, n: int) -> np.ndarray | None:
+    """The positions in the file of the ``n`` points of window ``key``'s block (None when the bin
+    task wrote none, or they cannot be read: those points are then not identified)."""
+    if not result.get("index"):
+        return None
+    if n == 0:
+        return np.empty(0, np.int64)
+    try:
+        pos = np.fromfile(os.path.join(result["dir"], _index_name(key)), "<i8")
+    except OSError:
+        return None
+    return pos if len(pos) == n else None
+
+
 def drop_block(result: dict, key: str) -> None:
     """Remove window ``key``'s block (once its chunk is written)."""
     if result and result.get("counts", {}).get(key):
-        try:
-            os.remove(os.path.join(result["dir"], _block_name(key)))
-        except FileNotFoundError:
-            pass
+        for name in (_block_name(key), _index_name(key)):
+            try:
+                os.remove(os.path.join(result["dir"], name))
+            except FileNotFoundError:
+                pass
 
 
 def block_bytes(result: dict, keys=None) -> int:
