@@ -95,23 +95,46 @@ def apply_noise(chunk, positions, results, stage):
                 recs.append(np.load(res["file"]))
             except (OSError, ValueError):
                 continue  # gone: these points are classified here
-    have = fid >= 0
-    if recs and have.any():
-        rec = np.concatenate(recs) if len(recs) > 1 else recs[0]
-        if len(recs) > 1:
-            rec = rec[np.argsort(rec["key"], kind="stable")]
-        ck = _keys(fid[have], pos[have])
-        i = np.minimum(np.searchsorted(rec["key"], ck), len(rec) - 1)
-        hit = rec["key"][i] == ck
-        idx = np.nonzero(have)[0]
-        found[idx[hit]] = True
-        noise[idx[hit]] = rec["noise"][i[hit]].astype(bool)
+    if recs:
+        _look_up(recs, fid, pos, found, noise)
     covered = int(found.sum())
     if covered < n:
         _classify_rest(chunk, stage, ~found, noise)
     cls = chunk.classification.copy()
     cls[noise] = CLASS_NOISE
     return replace(chunk, classification=cls), covered
+
+
+def _look_up(recs, fid, pos, found, noise) -> None:
+    """Set ``found`` and ``noise`` of the points (file id, position) that the tasks' records cover:
+    per file, a dense verdict array over its positions (0 unknown, 1 clean, 2 noise), no search."""
+    if not len(fid):
+        return
+    bounds = np.r_[0, np.nonzero(np.diff(fid))[0] + 1, len(fid)]  # the chunk's points come file by file
+    mask = (np.int64(1) << _FID_SHIFT) - 1
+    per_file: dict[int, list] = {}  # file id -> [(positions, noise)] of each record (sorted by key)
+    for rec in recs:
+        key = np.ascontiguousarray(rec["key"])
+        f_of = key >> _FID_SHIFT
+        cut = np.r_[0, np.nonzero(np.diff(f_of))[0] + 1, len(key)]
+        for a, b in zip(cut[:-1], cut[1:]):
+            per_file.setdefault(int(f_of[a]), []).append((key[a:b] & mask, rec["noise"][a:b]))
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        f = int(fid[a])
+        if f < 0:
+            continue
+        rows = slice(a, b)
+        p = pos[rows]
+        parts = per_file.get(f)
+        if not parts:
+            continue
+        size = max(int(p.max()), max(int(q[-1]) for q, _ in parts)) + 1
+        dense = np.zeros(size, np.uint8)
+        for q, v in parts:
+            dense[q] = 1 + v
+        v = dense[p]
+        found[rows] = v > 0
+        noise[rows] = v == 2
 
 
 def _classify_rest(chunk, stage, todo: np.ndarray, noise: np.ndarray) -> None:
