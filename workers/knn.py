@@ -8,6 +8,7 @@ does not depend on the cell size.
 from __future__ import annotations
 
 import math
+import os
 
 import numba
 import numpy as np
@@ -200,12 +201,13 @@ _SLACK = 1e-6
 
 
 @numba.njit(cache=True, nogil=True)
-def _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, nmean, cap, jcol, out_mean, out_j):
+def _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, nmean, cap, jcol, out_mean, out_j,
+                 cj0, cj1):
     """The SOR's k-NN statistics for k <= 8, the k smallest squared distances held in
     registers (b0 <= … <= b7, branch-free insertion; for k < 8 the first 8 − k slots
     hold −inf). Writes, at row ``order[i]``, ``out_mean`` = mean of min(distance,
     ``cap``) over the ``nmean`` nearest and, when ``jcol`` >= 0, ``out_j`` = distance of
-    neighbour ``jcol`` (inf beyond ``bound``)."""
+    neighbour ``jcol`` (inf beyond ``bound``), for the points of the cell rows cj0 … cj1 − 1."""
     b2 = bound * bound
     thr0 = np.nextafter(b2, np.inf)  # "none yet": every point within the bound gets in
     maxring = int(math.ceil((bound + _SLACK) / cell)) + 1
@@ -213,7 +215,7 @@ def _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, nmean,
     ring = np.empty(8 * maxring + 8, np.int64)
     lo_slot = 8 - k
     ninf = -np.inf
-    for cj in range(ncy):
+    for cj in range(cj0, cj1):
         for ci in range(ncx):
             c0 = cj * ncx + ci
             s0 = start[c0]
@@ -361,7 +363,7 @@ def _scan_slab(xs, ys, zs, i, xi, yi, zi, g2, j0, j1, step, k, bd, bi):
 
 @numba.njit(cache=True, nogil=True)
 def _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, full, out_d, out_i,
-                nmean, cap, jcol, out_mean, out_j):
+                nmean, cap, jcol, out_mean, out_j, cj0, cj1):
     """The same search for any k, with the neighbours' indices. ``full``: write the k
     distances (inf beyond ``bound``) and original indices (−1) to row ``order[i]`` of
     ``out_d`` / ``out_i``; otherwise what :func:`_knn8_kernel` writes."""
@@ -372,7 +374,7 @@ def _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, full, o
     bi = np.empty(k, np.int64)
     vals = np.empty(k)
     ring = np.empty(8 * maxring + 8, np.int64)
-    for cj in range(ncy):
+    for cj in range(cj0, cj1):
         for ci in range(ncx):
             c0 = cj * ncx + ci
             s0 = start[c0]
@@ -442,15 +444,48 @@ def _knn_run(x, y, z, k: int, bound: float, use_z: bool, full: bool, nmean: int 
     order, start, xs, ys, zs, box = _grid_sort(px, py, pz, cell, ncx, ncy)
     out_mean = np.empty(0 if full else n)
     out_j = np.empty(n if (jcol >= 0 and not full) else 0)
+    rows = _row_bands(start, ncx, ncy, n)
     if not full and k <= 8:
-        _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, int(k), float(bound), int(nmean), float(cap),
-                     int(jcol), out_mean, out_j)
+        _in_threads(lambda a, b: _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, int(k), float(bound),
+                                              int(nmean), float(cap), int(jcol), out_mean, out_j, a, b), rows)
         return None, None, out_mean, out_j
     out_d = np.empty((n if full else 0, k))
     out_i = np.empty((n if full else 0, k), np.int64)
-    _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, int(k), float(bound), bool(full), out_d, out_i,
-                int(nmean), float(cap), int(jcol), out_mean, out_j)
+    _in_threads(lambda a, b: _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, int(k), float(bound),
+                                         bool(full), out_d, out_i, int(nmean), float(cap), int(jcol), out_mean, out_j,
+                                         a, b), rows)
     return out_d, out_i, out_mean, out_j
+
+
+#: below this many points a search runs on one thread (threads cost more than they give)
+THREAD_POINTS = 200_000
+_POOL = None
+
+
+def _row_bands(start, ncx: int, ncy: int, n: int) -> list[tuple[int, int]]:
+    """The grid's cell rows cut into one band per core, of about equal numbers of points (the
+    search of each point is independent of the others: any cut gives the same result)."""
+    parts = min(os.cpu_count() or 1, 8) if n >= THREAD_POINTS else 1
+    if parts <= 1 or ncy < 2 * parts:
+        return [(0, ncy)]
+    row_first = start[np.arange(ncy + 1) * ncx]  # points before each row
+    cuts = np.searchsorted(row_first, np.arange(1, parts) * (n / parts))
+    edges = np.unique(np.r_[0, np.clip(cuts, 1, ncy - 1), ncy])
+    return [(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+
+
+def _in_threads(fn, bands) -> None:
+    """``fn(a, b)`` for every band, on a process-wide pool of threads (the kernels release the GIL)."""
+    global _POOL
+    if len(bands) == 1:
+        fn(*bands[0])
+        return
+    if _POOL is None or _POOL[0] != os.getpid():  # a forked child makes its own
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL = os.getpid(), ThreadPoolExecutor(max_workers=min(os.cpu_count() or 1, 8), thread_name_prefix="pointmill-knn")
+    for f in [_POOL[1].submit(fn, a, b) for a, b in bands]:
+        f.result()
 
 
 def knn(x, y, z, k: int, bound: float, use_z: bool = True) -> tuple[np.ndarray, np.ndarray]:
