@@ -201,7 +201,7 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
         pos = None
         if binned is not None:
             try:
-                pts = read_block(binned, wkey, ref.path)
+                pts = read_block(binned, wkey, ref.path, contiguous=False)  # copied once, below
                 if positions:
                     pos = read_positions(binned, wkey, len(pts))
             except UnreadableFileError as exc:
@@ -238,10 +238,25 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
         stats["positions"] = (fid, fpos)
     if not parts:
         return PointChunk.empty((ox, oy), bounds, tile_bounds, mosaic_crs), stats
+    # one copy of each field: the blocks' fields are strided views of their records
     cat = {f: np.concatenate([getattr(p, f) for p in parts]) if len(parts) > 1 else getattr(parts[0], f)
-           for f in FIELDS}
-    x = cat["x"] - ox  # new arrays: local float64 offsets from the tile corner
-    y = cat["y"] - oy
+           for f in FIELDS[2:]}
+    cat = {f: np.ascontiguousarray(v) for f, v in cat.items()}
+    x = _local(parts, "x", ox)  # new arrays: local float64 offsets from the tile corner
+    y = _local(parts, "y", oy)
     chunk = PointChunk(x, y, cat["z"], cat["classification"], cat["return_number"], cat["number_of_returns"],
                        (ox, oy), bounds, tile_bounds, mosaic_crs)
     return chunk, stats
+
+
+def _local(parts, f: str, o: float) -> np.ndarray:
+    """Field ``f`` of every part, minus ``o``, into one new array (the same values as concatenating
+    first: each element is one float64 subtraction)."""
+    n = sum(len(p) for p in parts)
+    out = np.empty(n, np.float64)
+    at = 0
+    for p in parts:
+        v = getattr(p, f)
+        np.subtract(v, o, out=out[at:at + len(v)])
+        at += len(v)
+    return out

@@ -184,8 +184,10 @@ def run_bin(task: BinTask, mosaic_crs: str, transforms=()) -> dict:
                 "error_type": type(exc).__name__}
 
 
-def read_block(result: dict, key: str, path: str) -> FilePoints:
-    """The points a bin task wrote for window ``key`` (``result``: what :func:`bin_file` returned)."""
+def read_block(result: dict, key: str, path: str, contiguous: bool = True) -> FilePoints:
+    """The points a bin task wrote for window ``key`` (``result``: what :func:`bin_file` returned);
+    ``contiguous=False``: their fields as strided views of the records (for a caller that copies them
+    anyway, as :func:`~workers.reader.read_chunk` concatenating the files does)."""
     n = int(result["counts"].get(key, 0))
     if n == 0:
         return FilePoints.empty()
@@ -196,7 +198,7 @@ def read_block(result: dict, key: str, path: str) -> FilePoints:
         raise UnreadableFileError(path, f"its scratch block {fn} cannot be read: {exc}") from exc
     if len(rec) != n:
         raise UnreadableFileError(path, f"its scratch block {fn} holds {len(rec)} points, {n} were written")
-    return FilePoints(*(np.ascontiguousarray(rec[f]) for f in FIELDS))
+    return FilePoints(*((np.ascontiguousarray(rec[f]) if contiguous else rec[f]) for f in FIELDS))
 
 
 def read_positions(result: dict, key: str, n: int) -> np.ndarray | None:
