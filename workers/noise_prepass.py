@@ -42,11 +42,13 @@ def run_noise_tile(task, ctx, root: str, bins: dict | None = None, skip: dict | 
     t0 = time.perf_counter()
     try:
         stage = ctx.stage("noise")
+        r = reach_margin(stage)
+        tb = task.tile_bounds
+        box = (tb[0] - r - 1.0, tb[1] - r - 1.0, tb[2] + r + 1.0, tb[3] + r + 1.0)  # and the exact test below
         chunk, st = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms, bins=bins, skip=skip,
-                               positions=True)
+                               positions=True, within=box)
         t_read = time.perf_counter() - t0
         fid, pos = st["positions"]
-        r = reach_margin(stage)
         x0, y0, x1, y1 = chunk.local_tile_bounds
         near = (chunk.x >= x0 - r) & (chunk.x <= x1 + r) & (chunk.y >= y0 - r) & (chunk.y <= y1 + r)
         sub = chunk.select(near)

@@ -160,7 +160,8 @@ def lost_entries(path: str, lost: dict) -> list[dict]:
 
 
 def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: FileCache | None = CACHE,
-               sources=None, bins=None, window=None, skip=None, positions: bool = False) -> tuple[PointChunk, dict]:
+               sources=None, bins=None, window=None, skip=None, positions: bool = False,
+               within=None) -> tuple[PointChunk, dict]:
     """Every point of ``task``'s buffered box from all its files, as a local-coordinate :class:`PointChunk`.
 
     ``transforms`` maps each source CRS (a file's ``crs_wkt``) to the plan chosen for it when
@@ -174,7 +175,8 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
     read statistics (points read, per-file operation applied, skipped files, ``lost``: one entry
     per file whose decoded points were partly left out, :data:`~workers.source.LOST_KINDS`).
     With ``positions``, the statistics' ``positions`` is (file id, position in the file) per point
-    of the chunk (int64 arrays, −1 for points not read from a block that records them).
+    of the chunk (int64 arrays, −1 for points not read from a block that records them). ``within``
+    (a box in the mosaic CRS) keeps only the points inside it (closed).
     """
     if window is None:
         bounds, tile_bounds, wkey = task.bounds, task.tile_bounds, task.key
@@ -223,6 +225,10 @@ def read_chunk(task: ChunkTask, mosaic_crs: str, *, transforms=None, cache: File
             stats["transforms"][ref.path] = plan.pipeline
         if pts is not None and pts.lost:
             stats["lost"].extend(lost_entries(ref.path, pts.lost))
+        if pts is not None and len(pts) and within is not None:
+            m = in_box(pts.x, pts.y, within)
+            pts = pts.select(m)
+            pos = None if pos is None else pos[m]
         if pts is not None and len(pts):
             parts.append(pts)
             ids.append((ref.id, pos))
