@@ -194,7 +194,7 @@ def run_chunk(task: ChunkTask, ctx: JobContext, bins: dict | None = None, skip: 
             if len(chunk):
                 done = ()
                 if pre is not None:
-                    chunk, done = _noise_from_prepass(chunk, st["positions"], pre, ctx, task.key, timings)
+                    chunk, done = _noise_from_prepass(chunk, st.pop("positions"), pre, ctx, task.key, timings)
                 prod = process_points(chunk, ctx, skip=done)
                 layers = prod.layers
                 timings.update(prod.timings)
