@@ -24,6 +24,24 @@ log = logging.getLogger(__name__)
 DEFAULT_BUDGET = 64 << 30  # bytes of blocks waiting to be read, at most (and half the free disk)
 
 
+#: noise tasks run when a tile plus the noise stage's reach is at most this share of the chunk's
+#: buffered box (area): at 200 m tiles and the defaults 0.32, at 500 m tiles 0.53 (where the
+#: lasR forest tiles ran no faster with them: the second read of the blocks ate the saving)
+NOISE_TASK_SHARE = 0.5
+
+
+def _noise_tasks_pay(ctx, plan):
+    """The job's noise stage, when per-tile noise tasks save work (:data:`NOISE_TASK_SHARE`); else None."""
+    from pointmill.workers.noise_prepass import reach_margin
+
+    stage = ctx.stage("noise") if hasattr(ctx, "stage") else None
+    if stage is None:
+        return None
+    t, b = plan.layout.grid.tile, plan.buffer
+    share = ((t + 2 * reach_margin(stage)) / (t + 2 * b)) ** 2 if b > 0 else 1.0
+    return stage if share <= NOISE_TASK_SHARE else None
+
+
 def scratch_root(output: str, token: str) -> Path | None:
     """Where a job writing ``output`` keeps its scratch store (None for an fsspec URL)."""
     if "://" in str(output):
@@ -57,7 +75,7 @@ class Prepass:
         self.root.mkdir(parents=True, exist_ok=False)
         free = shutil.disk_usage(self.root).free
         self.budget = float(budget if budget is not None else min(DEFAULT_BUDGET, 0.5 * free))
-        self.noise = self.ctx.stage("noise") if hasattr(self.ctx, "stage") else None
+        self.noise = _noise_tasks_pay(self.ctx, self.plan)
         self.record_bytes = RECORD.itemsize + (8 if self.noise is not None else 0)  # + the .idx positions
         self.noise_futures: dict[str, object] = {}  # tile key -> noise task future
         self._tasks = None  # (ti, tj) -> ChunkTask, built when first needed
