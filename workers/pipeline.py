@@ -195,10 +195,13 @@ def run_chunk(task: ChunkTask, ctx: JobContext, bins: dict | None = None, skip: 
             del chunk
         else:
             bins, local = _bin_locally(task, ctx, dict(bins or {}), skip or {}, timings)
-            layers, n_tile = _split_layers(task, ctx, windows, bins, skip, timings, stats, skipped)
+            tiles, n_tile = _split_layers(task, ctx, windows, bins, skip, timings, stats, skipped)
+            layers = None
         stage_event("write")
         tic = time.perf_counter()
-        tiles = crop_tile(ctx, layers)
+        if layers is not None:
+            tiles = crop_tile(ctx, layers)
+            del layers
         _writer(ctx).write_tile(task.ti, task.tj, tiles)
         timings["write"] = time.perf_counter() - tic
     finally:
@@ -245,7 +248,7 @@ def _merge_stats(stats: dict, skipped: dict, st: dict) -> None:
 
 def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings: dict, stats: dict,
                   skipped: dict) -> tuple[dict[str, np.ndarray], int]:
-    """The buffered layers of a tile computed one sub-window at a time, equal to a whole-tile run.
+    """The tile's layers (cropped, in their dtypes) computed one sub-window at a time, equal to a whole-tile run.
 
     The tile's buffered box is partitioned among the sub-windows (each owns its part of the tile,
     and the border ones the adjacent part of the buffer); each reads its part plus the full
@@ -253,78 +256,202 @@ def _split_layers(task: ChunkTask, ctx: JobContext, windows, bins, skip, timings
     the classes of the points it owns are those of a whole-tile run (every stage is seam-free).
     Its owned non-noise points then go into the tile's highest returns (exact in any order) and
     its owned ground points, thinned as the DTM stage thins them (per square of the global grid,
-    so exactly as a whole run thins them), into one chunk of the tile's ground; the raster stages
-    ("rasters": DSM, DTM, CHM) run once on it at the end. Memory: one sub-window's points, the
-    tile's rasters and the thinned ground.
+    so exactly as a whole run thins them), into scratch files, one per raster block. The raster
+    stages ("rasters": DSM, DTM, CHM) then run block by block (:func:`_raster_blocks`), each block
+    with the buffer their reach needs, and fill the tile's arrays. Memory: one sub-window's
+    points, or one block's ground and rasters, plus the tile's highest returns and its outputs;
+    nothing grows with the tile's point count.
     """
+    import shutil
+    import tempfile
+
     from .chunk import CLASS_GROUND, CLASS_NOISE
-    from .stages.dsm import HIGHEST
 
     ox, oy = task.tile_bounds[0], task.tile_bounds[1]
-    win = replace(ctx.window, origin=(ox, oy))  # the whole tile's window
     modes = [s.split_mode for s in ctx.stages]
     point_stages = [i for i, m in enumerate(modes) if m == "points"]
     raster_stages = [i for i, m in enumerate(modes) if m == "rasters"]
     dtm = ctx.stage("dtm")
     thin = dtm.thin if dtm is not None else 0.0
     k = task.split
-    high = np.full(win.shape, np.nan)
-    gx, gy, gz = [], [], []
+    rwin = _raster_window(ctx, (ox, oy))  # the tile and the raster stages' reach
+    blocks = _GroundBlocks(rwin, raster_block_cells(rwin.n, rwin.b))
+    high = np.full(rwin.shape[0] * rwin.shape[1], -np.inf)  # highest non-noise return per cell (-inf: none)
     n_tile = 0
     seen = False
-    for key, bounds, tile_bounds, (a, c) in windows:
-        tic = time.perf_counter()
-        chunk, st = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms, bins=bins,
-                               window=(key, bounds, tile_bounds), skip=skip)
-        _add(timings, "read", time.perf_counter() - tic)
-        _merge_stats(stats, skipped, st)
-        stage_event("read", points=int(stats["points_read"]))
-        if not len(chunk):
-            continue
-        seen = True
-        wctx = replace(ctx, window_tile=tile_bounds[2] - tile_bounds[0])
-        n_tile += int(chunk.in_tile().sum())
-        chunk, _ = _run_stages(chunk, {}, wctx, replace(wctx.window, origin=tuple(chunk.origin)), point_stages,
-                               timings)
-        tic = time.perf_counter()
-        dx, dy = tile_bounds[0] - ox, tile_bounds[1] - oy  # exact: both are whole multiples of the cells
-        x, y = chunk.x + dx, chunk.y + dy  # local to the tile's corner, as a whole-tile read gives them
-        own = np.ones(len(chunk), bool)
-        if a > 0:
-            own &= x >= dx
-        if a < k - 1:
-            own &= x < tile_bounds[2] - ox
-        if c > 0:
-            own &= y >= dy
-        if c < k - 1:
-            own &= y < tile_bounds[3] - oy
-        cls = chunk.classification
-        if raster_stages:
-            v = own & (cls != CLASS_NOISE)
-            high = np.fmax(high, raster.highest(win, x[v], y[v], chunk.z[v]))
-        if dtm is not None:
-            g = own & (cls == CLASS_GROUND)
-            if thin > 0 and g.any():
-                tx, ty, tz = raster.thin_nearest_centre(x[g], y[g], chunk.z[g], thin * win.cell, win.origin)
-            else:
-                tx, ty, tz = x[g], y[g], chunk.z[g]
-            gx.append(tx)
-            gy.append(ty)
-            gz.append(tz)
-        _add(timings, "dsm", time.perf_counter() - tic)  # the highest returns, as in the DSM stage
-        del chunk, x, y, cls
-    stage_event("read", points=int(stats["points_read"]), done=True)
-    if not seen:  # no point anywhere in the buffered box: as a whole-tile run, empty layers
-        return _empty_layers(ctx), 0
-    # the tile's thinned ground as one chunk (the raster stages read its ground points and,
-    # through HIGHEST, the highest non-noise return of each cell)
-    gx, gy, gz = (np.concatenate(v) if v else np.empty(0) for v in (gx, gy, gz))
-    n = len(gx)
-    ground = PointChunk(gx, gy, gz, np.full(n, CLASS_GROUND, np.uint8), np.ones(n, np.uint8), np.ones(n, np.uint8),
-                        (ox, oy), tuple(task.bounds), tuple(task.tile_bounds), ctx.crs_wkt)
-    _, layers = _run_stages(ground, {HIGHEST: high}, ctx, win, raster_stages, timings)
-    layers.pop(HIGHEST, None)
-    return layers, n_tile
+    blocks.open(tempfile.mkdtemp(prefix=f"pointmill-{task.key}-ground-"))
+    try:
+        for key, bounds, tile_bounds, (a, c) in windows:
+            tic = time.perf_counter()
+            chunk, st = read_chunk(task, ctx.crs_wkt, transforms=ctx.transforms, bins=bins,
+                                   window=(key, bounds, tile_bounds), skip=skip)
+            _add(timings, "read", time.perf_counter() - tic)
+            _merge_stats(stats, skipped, st)
+            stage_event("read", points=int(stats["points_read"]))
+            if not len(chunk):
+                continue
+            seen = True
+            wctx = replace(ctx, window_tile=tile_bounds[2] - tile_bounds[0])
+            n_tile += int(chunk.in_tile().sum())
+            chunk, _ = _run_stages(chunk, {}, wctx, replace(wctx.window, origin=tuple(chunk.origin)), point_stages,
+                                   timings)
+            tic = time.perf_counter()
+            dx, dy = tile_bounds[0] - ox, tile_bounds[1] - oy  # exact: both are whole multiples of the cells
+            x, y = chunk.x + dx, chunk.y + dy  # local to the tile's corner, as a whole-tile read gives them
+            own = np.ones(len(chunk), bool)
+            if a > 0:
+                own &= x >= dx
+            if a < k - 1:
+                own &= x < tile_bounds[2] - ox
+            if c > 0:
+                own &= y >= dy
+            if c < k - 1:
+                own &= y < tile_bounds[3] - oy
+            cls = chunk.classification
+            if raster_stages:
+                v = own & (cls != CLASS_NOISE)
+                raster.highest_into(rwin, x[v], y[v], chunk.z[v], high)
+            if dtm is not None:
+                g = own & (cls == CLASS_GROUND)
+                if thin > 0 and g.any():
+                    tx, ty, tz = raster.thin_nearest_centre(x[g], y[g], chunk.z[g], thin * rwin.cell, rwin.origin)
+                else:
+                    tx, ty, tz = x[g], y[g], chunk.z[g]
+                blocks.add(tx, ty, tz)
+            _add(timings, "dsm", time.perf_counter() - tic)  # the highest returns, as in the DSM stage
+            del chunk, x, y, cls
+        stage_event("read", points=int(stats["points_read"]), done=True)
+        if not seen:  # no point anywhere in the buffered box: as a whole-tile run, empty layers
+            return crop_tile(ctx, _empty_layers(ctx)), 0
+        blocks.close()
+        high[high == -np.inf] = np.nan
+        tiles = _raster_blocks(task, ctx, rwin, high.reshape(rwin.shape), blocks, raster_stages, timings)
+    finally:
+        blocks.close()
+        shutil.rmtree(blocks.folder, ignore_errors=True)
+    return tiles, n_tile
+
+
+def _raster_window(ctx: JobContext, origin) -> raster.RasterWindow:
+    """The tile's window for the raster stages of a split chunk: buffered by what they need of the
+    highest returns and the ground around a cell (the most, over those stages, of their
+    neighbourhood plus how far later stages need their results), in whole cells, at most the job's
+    buffer."""
+    cell = ctx.layout.grid.cell
+    need = 0.0
+    for s, (_, margin) in zip(ctx.stages, ctx.stage_windows):
+        if s.split_mode == "rasters":
+            need = max(need, s.neighbourhood(cell) + margin)
+    b = min(int(np.ceil(need / cell - 1e-9)) + 1, int(round(ctx.buffer / cell)))
+    return raster.RasterWindow(ctx.layout.grid.tile, cell, b * cell, origin=tuple(origin))
+
+
+#: side (in cells, its buffer included) of the blocks a split chunk's raster stages run in, at most
+#: (unless the buffer alone is wider): a block's ground TIN holds at most this many squared points
+RASTER_BLOCK_CELLS = 1024
+
+
+def raster_block_cells(n: int, b: int, limit: int | None = None) -> int:
+    """The side (cells) of the square blocks that a tile of ``n`` cells is cut into for the raster
+    stages of a split chunk (blocks buffered by ``b`` cells): the largest divisor of ``n`` whose
+    buffered block is at most ``limit`` cells wide (at least ``b``, when the buffer alone is wider)."""
+    target = max((limit or RASTER_BLOCK_CELLS) - 2 * b, b, 1)
+    return max(d for d in range(1, n + 1) if n % d == 0 and d <= target)
+
+
+class _GroundBlocks:
+    """A split chunk's thinned ground points (local to the tile's corner), spilled to one scratch file
+    per raster block: each point goes to every block whose buffered window holds it."""
+
+    def __init__(self, rwin: raster.RasterWindow, side: int):
+        self.rwin, self.side = rwin, side
+        self.k = rwin.n // side  # blocks per tile side
+        self.folder = None
+        self._files: dict[tuple[int, int], object] = {}
+        self.counts: dict[tuple[int, int], int] = {}
+
+    def open(self, folder: str) -> None:
+        self.folder = folder
+
+    def box(self, i: int, j: int) -> tuple[float, float, float, float]:
+        """Block (i, j)'s buffered window, local to the tile's corner (closed)."""
+        s, b = self.side * self.rwin.cell, self.rwin.b * self.rwin.cell
+        return (i * s - b, j * s - b, (i + 1) * s + b, (j + 1) * s + b)
+
+    def add(self, x, y, z) -> None:
+        if not len(x):
+            return
+        s, b = self.side * self.rwin.cell, self.rwin.b * self.rwin.cell
+        i0 = max(int(np.floor((x.min() - b) / s)) - 1, 0)
+        i1 = min(int(np.floor((x.max() + b) / s)) + 1, self.k - 1)
+        j0 = max(int(np.floor((y.min() - b) / s)) - 1, 0)
+        j1 = min(int(np.floor((y.max() + b) / s)) + 1, self.k - 1)
+        for i in range(i0, i1 + 1):
+            for j in range(j0, j1 + 1):
+                bx0, by0, bx1, by1 = self.box(i, j)
+                m = (x >= bx0) & (x <= bx1) & (y >= by0) & (y <= by1)
+                if not m.any():
+                    continue
+                f = self._files.get((i, j))
+                if f is None:
+                    f = self._files[(i, j)] = open(os.path.join(self.folder, f"g_{i}_{j}.f8"), "wb")
+                f.write(np.column_stack([x[m], y[m], z[m]]).tobytes())
+                self.counts[(i, j)] = self.counts.get((i, j), 0) + int(m.sum())
+
+    def close(self) -> None:
+        for f in self._files.values():
+            f.close()
+        self._files.clear()
+
+    def points(self, i: int, j: int):
+        """Block (i, j)'s ground points (x, y, z local to the tile's corner)."""
+        n = self.counts.get((i, j), 0)
+        if not n:
+            return np.empty(0), np.empty(0), np.empty(0)
+        a = np.fromfile(os.path.join(self.folder, f"g_{i}_{j}.f8"), np.float64).reshape(n, 3)
+        return (np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1]), np.ascontiguousarray(a[:, 2]))
+
+
+def _raster_blocks(task: ChunkTask, ctx: JobContext, rwin: raster.RasterWindow, high: np.ndarray,
+                   blocks: _GroundBlocks, raster_stages, timings: dict) -> dict[str, np.ndarray]:
+    """The raster stages of a split chunk, run block by block into the tile's arrays.
+
+    Each block is a window of the global grid (its own tile of ``blocks.side`` cells, buffered as
+    ``rwin``), given the highest returns and the ground points of its buffered window: since each
+    raster stage's result at a cell depends only on those within its reach (which that buffer
+    covers), the block's cells are those of a whole-tile run."""
+    from .chunk import CLASS_GROUND
+    from .stages.dsm import HIGHEST
+
+    ox, oy = rwin.origin
+    nb, bb, cell = blocks.side, rwin.b, rwin.cell
+    s = nb * cell
+    tiles = {a.name: _filled(a, a.chunk_per_tile) for a in ctx.outputs}
+    for a in ctx.outputs:
+        if a.grid != "base":
+            raise ValueError(f"layer {a.name!r} is not on the base grid: its stage cannot run in sub-windows")
+    for j in range(blocks.k):
+        for i in range(blocks.k):
+            bo = (ox + i * s, oy + j * s)
+            bwin = raster.RasterWindow(s, cell, bb * cell, origin=bo)
+            r = (blocks.k - 1 - j) * nb  # rwin's row (and column) of the block window's first cell
+            hb = high[r:r + nb + 2 * bb, i * nb:i * nb + nb + 2 * bb].copy()
+            gx, gy, gz = blocks.points(i, j)
+            gx -= i * s  # local to the block's corner: exact (whole multiples of the cell)
+            gy -= j * s
+            n = len(gx)
+            ground = PointChunk(gx, gy, gz, np.full(n, CLASS_GROUND, np.uint8), np.ones(n, np.uint8),
+                                np.ones(n, np.uint8), bo, (bo[0] - bb * cell, bo[1] - bb * cell, bo[0] + s + bb * cell,
+                                                           bo[1] + s + bb * cell), (bo[0], bo[1], bo[0] + s, bo[1] + s),
+                                ctx.crs_wkt)
+            _, layers = _run_stages(ground, {HIGHEST: hb}, ctx, bwin, raster_stages, timings)
+            rs, cs = bwin.tile_slice
+            for a in ctx.outputs:
+                arr = layers.get(a.name)
+                if arr is not None:
+                    tiles[a.name][..., r:r + nb, i * nb:i * nb + nb] = arr[..., rs, cs].astype(a.dtype)
+            del layers, ground, hb
+    return tiles
 
 
 def _add(d: dict, k: str, v: float) -> None:

@@ -36,6 +36,15 @@ def highest(win: RasterWindow, x, y, z) -> np.ndarray:
     return _extremes(win, x, y, z, 1.0, -np.inf)
 
 
+def highest_into(win: RasterWindow, x, y, z, flat: np.ndarray) -> None:
+    """Raise ``flat`` (the window's cells, row-major; −inf where none yet) to the highest z of the
+    points in each cell: over several point sets, :func:`highest` of their union (−inf for NaN)."""
+    h, w = win.shape
+    c0, r0 = win.global_corner
+    _extreme_per_cell(np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(z, np.float64),
+                      float(win.origin[0]), float(win.origin[1]), c0, r0, float(win.cell), h, w, 1.0, flat)
+
+
 def lowest(win: RasterWindow, x, y, z) -> np.ndarray:
     """Lowest z per cell (NaN where a cell holds no point)."""
     return _extremes(win, x, y, z, -1.0, np.inf)
