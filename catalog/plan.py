@@ -38,7 +38,8 @@ class ChunkTask:
 
     ``split`` > 1: the tile is processed in ``split`` × ``split`` sub-windows (each with the full
     buffer; see :meth:`windows`), so that no window holds more points than a worker's memory
-    allows; the tile is still written once, by this one task.
+    allows; the tile is still written once, by this one task. Their edges fall on whole multiples
+    of ``quantum`` (see :func:`tile_windows`).
     """
 
     ti: int
@@ -47,6 +48,7 @@ class ChunkTask:
     bounds: tuple[float, float, float, float]
     files: tuple[FileRef, ...]
     split: int = 1
+    quantum: float = 0.0
 
     @property
     def key(self) -> str:
@@ -55,7 +57,7 @@ class ChunkTask:
     def windows(self) -> list[tuple[str, tuple, tuple, tuple[int, int]]]:
         """(key, buffered box, box, (column, row from the south)) of each window the tile is processed in."""
         return tile_windows(self.ti, self.tj, self.tile_bounds[2] - self.tile_bounds[0],
-                            self.bounds[2] - self.tile_bounds[2], self.split)
+                            self.bounds[2] - self.tile_bounds[2], self.split, self.quantum)
 
     @property
     def fingerprint(self) -> str:
@@ -66,33 +68,41 @@ class ChunkTask:
         return h.hexdigest()
 
 
-def tile_windows(ti: int, tj: int, tile: float, buffer: float, split: int = 1):
-    """The windows tile (ti, tj) is processed in: the tile itself, or ``split`` × ``split`` sub-windows
-    of side tile / split, each buffered by ``buffer``. Every reader of a window (direct or from the
-    scratch store) uses these very floats, so that their box tests agree to the last bit."""
+def tile_windows(ti: int, tj: int, tile: float, buffer: float, split: int = 1, quantum: float = 0.0):
+    """The windows tile (ti, tj) is processed in: the tile itself, or ``split`` × ``split`` sub-windows,
+    each buffered by ``buffer``: of side tile / split when ``split`` divides the tile's ``quantum``s
+    (or without a quantum), else with edges at whole multiples of ``quantum`` (sides differing by one
+    quantum at most). Every reader of a window (direct or from the scratch store) uses these very
+    floats, so that their box tests agree to the last bit."""
     t, b = float(tile), float(buffer)
     x0, y0 = ti * t, tj * t
     if split <= 1:
         x1, y1 = (ti + 1) * t, (tj + 1) * t
         return [(f"t_{ti}_{tj}", (x0 - b, y0 - b, x1 + b, y1 + b), (x0, y0, x1, y1), (0, 0))]
-    s = t / split
+    nq = int(round(t / quantum)) if quantum > 0 else 0
+    if nq and nq % split:
+        q = float(quantum)
+        ex = [x0 + q * ((a * nq) // split) for a in range(split)] + [(ti + 1) * t]
+        ey = [y0 + q * ((c * nq) // split) for c in range(split)] + [(tj + 1) * t]
+    else:
+        s = t / split
+        ex = [x0 + a * s for a in range(split)] + [(ti + 1) * t]
+        ey = [y0 + c * s for c in range(split)] + [(tj + 1) * t]
     out = []
     for c in range(split):
         for a in range(split):
-            sx0, sy0 = x0 + a * s, y0 + c * s
-            sx1 = x0 + (a + 1) * s if a + 1 < split else (ti + 1) * t
-            sy1 = y0 + (c + 1) * s if c + 1 < split else (tj + 1) * t
+            sx0, sy0, sx1, sy1 = ex[a], ey[c], ex[a + 1], ey[c + 1]
             out.append((f"t_{ti}_{tj}_s{a}_{c}", (sx0 - b, sy0 - b, sx1 + b, sy1 + b), (sx0, sy0, sx1, sy1), (a, c)))
     return out
 
 
 def split_for(points: float, tile: float, buffer: float, limit: float, quantum: float) -> int:
     """The smallest k such that each of the k × k sub-windows of a chunk reading ``points`` (spread
-    evenly over the buffered tile) reads at most ``limit`` points, among the k for which the
-    sub-window side tile / k is a whole multiple of ``quantum`` (every cell a stage bins on).
-    When none is small enough (the buffer alone holds more), the smallest k whose sub-windows read
-    at most twice the buffer's floor (2·buffer)², since finer ones would save little memory for
-    much more reading. 1 when the chunk is within the limit."""
+    evenly over the buffered tile) reads at most ``limit`` points, the sub-windows' edges falling on
+    whole multiples of ``quantum`` (every cell a stage bins on; :func:`tile_windows`), so that the
+    widest is ceil(n / k) quanta for a tile of n. When none is small enough (the buffer alone holds
+    more), the smallest k whose sub-windows read at most twice the buffer's floor (2·buffer)², since
+    finer ones would save little memory for much more reading. 1 when the chunk is within the limit."""
     if not limit or points <= limit:
         return 1
     t, b = float(tile), float(buffer)
@@ -100,14 +110,14 @@ def split_for(points: float, tile: float, buffer: float, limit: float, quantum: 
     if n < 2 or abs(n * quantum - t) > 1e-6 * t:
         return 1
     density = points / (t + 2 * b) ** 2
-    ks = [k for k in range(2, n + 1) if n % k == 0]
-    for k in ks:
-        if density * (t / k + 2 * b) ** 2 <= limit:
+    side = {k: -(-n // k) * quantum for k in range(2, n + 1)}  # the widest sub-window's side
+    for k, w in side.items():
+        if density * (w + 2 * b) ** 2 <= limit:
             return k
-    for k in ks:
-        if (t / k + 2 * b) ** 2 <= 2 * (2 * b) ** 2:
+    for k, w in side.items():
+        if (w + 2 * b) ** 2 <= 2 * (2 * b) ** 2:
             return k
-    return ks[-1] if ks else 1
+    return n
 
 
 def file_boxes_in(records: Sequence[FileRecord], dst_crs: str, densify: int = 21) -> np.ndarray:
@@ -287,7 +297,8 @@ class Plan:
         out = []
         for p, c in zip(pairs, chunk_of_pair):
             ti, tj = self._tile_ij(self._tile_id[p:p + 1])
-            for key, box, _, _ in tile_windows(int(ti[0]), int(tj[0]), t, self.buffer, int(splits[c])):
+            for key, box, _, _ in tile_windows(int(ti[0]), int(tj[0]), t, self.buffer, int(splits[c]),
+                                               self.split_quantum):
                 if not (fb[2] < box[0] or fb[0] > box[2] or fb[3] < box[1] or fb[1] > box[3]):
                     out.append((key, box))
         return out
@@ -373,7 +384,7 @@ class Plan:
                 files.append(ref)
             x0, y0, x1, y1 = ti * t, tj * t, (ti + 1) * t, (tj + 1) * t
             yield ChunkTask(ti, tj, (x0, y0, x1, y1), (x0 - b, y0 - b, x1 + b, y1 + b), tuple(files),
-                            int(splits[k]))
+                            int(splits[k]), self.split_quantum if splits[k] > 1 else 0.0)
 
 
 def catalog_extent(catalog: Catalog, crs: str, exclude=()) -> tuple[float, float, float, float]:

@@ -95,7 +95,7 @@ def test_split_choice():
     # 10 M points over a 500 m tile with a 59 m buffer, at most 3 M a window, sides multiples of 10 m
     # (density 26.2 pts/m²: 2 × 2 windows of 250 + 2·59 m hold 3.55 M points, 5 × 5 of 100 + 2·59 m 1.24 M)
     assert split_for(10e6, 500.0, 59.0, 4e6, 10.0) == 2
-    assert split_for(10e6, 500.0, 59.0, 3e6, 10.0) == 5  # sides 250, 100, 50, 20, 10 m divide 500 m
+    assert split_for(10e6, 500.0, 59.0, 3e6, 10.0) == 3  # sides of 160, 170 and 170 m (edges on 10 m)
     assert split_for(2e6, 500.0, 59.0, 3e6, 10.0) == 1
     assert split_for(50e6, 1000.0, 59.0, 5e6, 10.0) == 5
     assert split_for(10e6, 500.0, 59.0, 3e6, 500.0) == 1  # no finer side divides the tile
