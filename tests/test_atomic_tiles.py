@@ -4,6 +4,7 @@ of space after a given number of bytes (``FullDisk``); the real full disk (a tmp
 ``tests/test_broken_inputs.py``."""
 from __future__ import annotations
 
+import asyncio
 import errno
 
 import numpy as np
@@ -37,6 +38,8 @@ class FullDisk(WrapperStore):
     async def set(self, key, value):
         if self._is_chunk(key):
             s = self.state
+            if s.get("delay", {}).get(key):
+                await asyncio.sleep(s["delay"][key])  # a write still in flight when another one fails
             n = len(value)
             if s["used"] - s["sizes"].get(key, 0) + n > s["capacity"] or s["fail"](key):
                 raise OSError(errno.ENOSPC, "No space left on device", key)
@@ -85,11 +88,27 @@ def nodata(a, k):
     return (a == 255).all() if k == DTM_FILLED else np.isnan(a).all()
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known defect, about 1 run in 2: when the disk is too full for the first layer of a tile, the "
-    "tile's layers are written concurrently, and (not yet diagnosed) a write still in flight likely lands after the rollback, "
-    "leaving one layer of the failed tile with data; the real-tmpfs test (test_broken_inputs) and a "
-    "resume recompute it, but the rollback must wait for every write of the batch"))
+def test_a_write_in_flight_when_another_fails_lands_before_the_rollback(tmp_path, full_disk):
+    """The defect behind the intermittent failure below (about 1 run in 2): the tile's layers are
+    stored concurrently, and the batch raised at the first failure while the others were still in
+    flight, so a write landing after the rollback left that layer of the failed tile with data.
+    Made deterministic: the dtm's write is held back while the dsm's fails."""
+    out = tmp_path / "m.zarr"
+    lay = layout()
+    mid = create_mosaic(out, lay, f"EPSG:{EPSG}", mosaic_arrays(lay, ["dsm", "dtm", "chm"]))
+    full_disk["location"] = str(out)
+    w = MosaicWriter(out, lay, mid)
+    full_disk["delay"] = {"dtm/0.1": 0.3}
+    full_disk["fail"] = lambda key: key == "dsm/0.1"
+    with pytest.raises(OSError, match="No space left on device"):
+        w.write_tile(1, 0, tile_layers(2.0))
+    assert "dtm/0.1" in full_disk["written"]  # it was stored, then reset
+    got = read_tiles(out)
+    for k in LAYERS:
+        assert nodata(got[k][:, 10:20], k), k
+    assert full_disk["used"] == 0
+
+
 def test_a_failed_write_leaves_every_layer_of_the_tile_at_nodata(tmp_path, full_disk):
     out = tmp_path / "m.zarr"
     lay = layout()

@@ -473,7 +473,14 @@ async def _delete_all(paths) -> None:
 
 
 async def _write_all(writes) -> None:
-    await asyncio.gather(*(arr.async_array.setitem(index, data) for arr, index, data in writes))
+    # every write of the batch ends (stored or failed) before an error goes on: a plain gather would
+    # raise at the first failure while the others are still in flight on zarr's loop, and one landing
+    # after the caller's rollback would leave that layer of a failed tile with data
+    results = await asyncio.gather(*(arr.async_array.setitem(index, data) for arr, index, data in writes),
+                                   return_exceptions=True)
+    errors = [r for r in results if isinstance(r, BaseException)]
+    if errors:
+        raise errors[0]
 
 
 def read_attrs(path) -> dict:
