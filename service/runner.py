@@ -85,6 +85,10 @@ class _Driver:
         self.lost_read: dict[tuple[str, str], dict] = {}  # (path, kind) -> lost_files entry (read stage)
         self.attempts = _AttemptTracker(client, f"pointmill-{self.token}-")
         self.watch = _SchedulerWatch(client, scheduler_grace, clock)
+        # chunks whose attempt was lost with the scheduler (chunk key -> attempt): neither done nor
+        # failed; submitted again if the client reconnects, else cancelled (a resume computes them)
+        self.parked: dict[str, int] = {}
+        self.resubmits = 0
         # stage events from the workers (workers/events.py): chunk key -> stage, points read
         self.events_topic: str | None = f"pointmill-progress-{self.token}"
         self.live_stage: dict[str, str] = {}
@@ -148,9 +152,11 @@ class _Driver:
             gone = self.watch.check()
             if gone is not None:  # the scheduler went away: stop now, the ledger resumes later
                 raise ClusterError(gone)
-            if self.watch.disconnected:  # its futures were cancelled; wait for it (within the grace)
+            if self.watch.disconnected or not self.watch.connected():  # wait for it (within the grace)
                 time.sleep(0.2)
                 continue
+            if self.parked:  # the client reconnected: the attempts lost with the scheduler go again
+                self.resubmit_parked()
             self.count_lost_attempts()
             now = self.clock()
             deadline = self.m.next_deadline()
@@ -161,7 +167,7 @@ class _Driver:
                     break
             now = self.clock()
             self.apply(self.m.handle(Tick(now)))
-            if self.resize and now - last_resize > 5.0:
+            if self.resize and now - last_resize > 5.0 and self.watch.connected():
                 last_resize = now
                 w = default_window(self.client)
                 if w != self.m.window:
@@ -188,6 +194,12 @@ class _Driver:
             return  # cancelled or superseded
         del self.futures[key]
         now = self.clock()
+        if not (future.status == "finished" and isinstance(result, dict) and result.get("ok")) \
+                and self.watch.lost_with_scheduler(future):
+            # not the chunk's failure: its attempt went with the scheduler (the client cancels every
+            # future when the connection drops, and submissions fail once it has closed)
+            self.park(key, "its attempt was lost with the Dask scheduler")
+            return
         if future.status == "finished" and isinstance(result, dict) and "ok" in result:
             outcome = result
         elif future.status == "error":
@@ -263,19 +275,45 @@ class _Driver:
             keys.append(t.key)
         return TasksFed(self.clock(), tuple(keys), skipped, exhausted=self.source_done and not self.buffer)
 
-    def submit(self, a: Submit):
+    def submit(self, a: Submit, suffix: str = ""):
         task = self.tasks[a.key]
+        if self.parked or not self.watch.connected():  # the scheduler is away: it waits with the others
+            self.park(a.key, "submitted while the Dask scheduler was away", a.attempt)
+            return
         self.ledger.start(a.key, getattr(task, "fingerprint", None))
         with self.live_lock:
             self.live_stage.pop(a.key, None)
             self.live_read.pop(a.key, None)
-        extra = self.chunk_extra(task)
-        fut = self.client.submit(execute_announced, self.chunk_fn, task, self.ctx, self.events_topic,
-                                 *((extra,) if extra else ()),
-                                 key=f"pointmill-{self.token}-{a.key}-{a.attempt}", pure=False, retries=0)
+        try:
+            extra = self.chunk_extra(task)
+            fut = self.client.submit(execute_announced, self.chunk_fn, task, self.ctx, self.events_topic,
+                                     *((extra,) if extra else ()),
+                                     key=f"pointmill-{self.token}-{a.key}-{a.attempt}{suffix}", pure=False,
+                                     retries=0)
+        except Exception as exc:  # noqa: BLE001 - the client closed under us ("can't send update-graph")
+            if not self.watch.lost_with_scheduler():
+                raise
+            self.park(a.key, f"its submission failed with the Dask scheduler away ({type(exc).__name__})", a.attempt)
+            return
         self.futures[a.key] = fut
         self.by_future[fut.key] = a.key
         self.ac.add(fut)
+
+    def park(self, key: str, why: str, attempt: int | None = None) -> None:
+        """Chunk ``key`` lost its attempt with the scheduler: it stays in flight for the job (neither
+        done nor failed) until the client reconnects (:meth:`resubmit_parked`) or the job stops, when it
+        is recorded cancelled, so that a resume computes it."""
+        if key not in self.parked:
+            log.info("chunk %s: %s; it waits for the scheduler", key, why)
+        self.parked[key] = attempt if attempt is not None else self.m._attempts.get(key, 1)
+
+    def resubmit_parked(self) -> None:
+        """The client has its scheduler again: submit the parked chunks anew (same attempt, new key)."""
+        parked, self.parked = self.parked, {}
+        self.resubmits += 1
+        for key, attempt in sorted(parked.items()):
+            if key in self.m.in_flight:
+                self.submit(Submit(key, attempt), suffix=f"r{self.resubmits}")
 
     def mark(self, a: MarkChunk):
         o = self.outcomes.pop(a.key, {})
@@ -380,7 +418,8 @@ class _Driver:
             report.extras["worker_peak_mb"] = {w: round(v, 1) for w, v in sorted(self.peak_rss.items())}
         from .cluster import memory_kills
 
-        kills = memory_kills(self.client)
+        # (a lost scheduler has nothing more to tell, and asking it blocks until the client gives up)
+        kills = memory_kills(self.client) if self.watch.connected() else []
         if kills:
             report.extras["memory_kills"] = [
                 {"worker": k.get("worker"), "rss_mb": round((k.get("rss") or 0) / 2**20),
@@ -602,12 +641,34 @@ class _SchedulerWatch:
     def disconnected(self) -> bool:
         return self.since is not None
 
+    def connected(self) -> bool:
+        """Whether the client is connected to its scheduler right now (its status can still say
+        ``running`` for an instant after the connection dropped: the stream's state says it first)."""
+        if str(getattr(self.client, "status", "running")) not in ("running", "newly-created"):
+            return False
+        comm = getattr(self.client, "scheduler_comm", None)
+        try:
+            return not (comm is not None and comm.closed())
+        except Exception:  # noqa: BLE001 - a test double
+            return True
+
+    def lost_with_scheduler(self, future=None) -> bool:
+        """Whether a failed ``future`` (or submission) failed because the scheduler went away: the
+        client cancelled it when the connection dropped or restarted, or is not connected now. The
+        runner then never counts it as the chunk's failure."""
+        exc = getattr(getattr(future, "_state", None), "exception", None)
+        if getattr(exc, "reason", None) in ("scheduler-connection-lost", "scheduler-restart"):
+            return True
+        return not self.connected()
+
     def check(self) -> str | None:
         """None while the scheduler is there (or within the grace); else why the job must stop."""
         status = str(getattr(self.client, "status", "running"))
-        if status in ("running", "newly-created"):
+        if status in ("running", "newly-created") and self.connected():
             self.since = None
             return None
+        if status in ("running", "newly-created"):
+            status = "disconnected"
         now = self.clock()
         if self.since is None:
             self.since = now
@@ -752,5 +813,5 @@ def _chunk_of(task_key: str) -> str | None:
     """The chunk key (``t_I_J``) inside a chunk task's Dask key ``pointmill-TOKEN-t_I_J-ATTEMPT``."""
     import re
 
-    m = re.match(r"^pointmill-[0-9a-f]+-(t_-?\d+_-?\d+)-\d+$", str(task_key))
+    m = re.match(r"^pointmill-[0-9a-f]+-(t_-?\d+_-?\d+)-\d+(?:r\d+)?$", str(task_key))
     return m.group(1) if m else None

@@ -34,7 +34,7 @@ pytestmark = pytest.mark.cluster
 class DaskCLI:
     """A scheduler and ``n`` workers, each its own process, from the ``dask`` command line."""
 
-    def __init__(self, root: Path, n: int = 2, port: int | None = None):
+    def __init__(self, root: Path, n: int = 2, port: int | None = None, worker_args: dict | None = None):
         self.port = port or free_port()
         self.address = f"tcp://127.0.0.1:{self.port}"
         self.root = root
@@ -51,7 +51,8 @@ class DaskCLI:
                 time.sleep(0.1)
         self.workers = [self._start(f"worker{i}", ["worker", self.address, "--host", "127.0.0.1", "--nthreads", "1",
                                                    "--no-nanny", "--no-dashboard", "--name", f"w{i}",
-                                                   "--death-timeout", "120"])
+                                                   "--death-timeout", "120",
+                                                   *(worker_args or {}).get(i, ())])
                         for i in range(n)]
         from distributed import Client
 
@@ -127,6 +128,39 @@ def assert_same_mosaic(a, b):
         np.testing.assert_array_equal(a[k], b[k], err_msg=k)
 
 
+# a Dask worker preload (a hook of Dask's, not of pointmill): every chunk this worker runs first
+# holds it for some seconds, so that a SIGKILL sent as one starts always lands mid-chunk
+SLOW_PRELOAD = """
+import time
+import pointmill.workers.pipeline as pipeline
+
+# Dask may import a preload twice (it reloads the module): wrap the original function once
+_real = pipeline.__dict__.setdefault("_run_chunk_unslowed", pipeline.run_chunk)
+
+
+def run_chunk(*args, **kwargs):
+    time.sleep({seconds})
+    return _real(*args, **kwargs)
+
+
+pipeline.run_chunk = run_chunk  # the chunk function is pickled by reference: this worker resolves it here
+"""
+
+
+def slow_preload(tmp_path, seconds: float = 5.0) -> list[str]:
+    path = tmp_path / "slow_chunks.py"
+    path.write_text(SLOW_PRELOAD.format(seconds=seconds))
+    return ["--preload", str(path)]
+
+
+def slow_chunk(task, ctx, **kwargs):
+    """The chunk function, one second slower (a test's chunk_fn: chunks stay in flight)."""
+    from pointmill.workers.pipeline import run_chunk
+
+    time.sleep(1.0)
+    return run_chunk(task, ctx, **kwargs)
+
+
 class Starts:
     """The chunk attempts starting on the cluster, as pointmill's workers announce them."""
 
@@ -160,20 +194,19 @@ class Starts:
         self.client.close()
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known race, about 1 run in 12: a 20 m chunk can finish before the SIGKILL lands, and then no "
-    "attempt is lost; the victim's chunk should be made slower"))
 def test_a_killed_worker_costs_one_attempt_counted_and_nothing_else(scene, tmp_path):
     root = scene
-    dask = DaskCLI(tmp_path)
+    # the victim's chunks each take 5 s more (a Dask preload), so the kill always lands mid-chunk
+    # (a 20 m chunk takes a few tens of ms: it could finish before the SIGKILL landed, 1 run in 12)
+    dask = DaskCLI(tmp_path, worker_args={1: slow_preload(tmp_path)})
     server = Server(root, tmp_path / "svc.sqlite", scheduler=dask.address, roots=common(root, tmp_path))
     starts = Starts(dask.address)
     try:
         job = server.client.submit(job_spec(root / "cat.sqlite", tmp_path / "killed_worker.zarr"))
         victim = dask.worker_addresses["w1"]
-        # a chunk is running on w1, six others started before; killed at once (a 20 m chunk takes a
-        # few tens of ms: any wait here may let it finish first)
-        started = starts.wait_on(victim, after=6)
+        # w1's first chunk is running (for 5 s at least: the other worker does the rest meanwhile);
+        # killed at once
+        started = starts.wait_on(victim, after=0)
         t_kill = time.time()
         dask.kill(dask.workers[1])
         st = job.wait(poll=0.2, timeout=240)
@@ -233,11 +266,46 @@ def test_a_killed_scheduler_fails_the_job_within_a_minute_and_it_resumes_on_a_ne
         dask.close()
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "known defect, about 1 run in 3 on a fresh venv: when the scheduler dies while chunks are being "
-    "submitted, their submissions fail ('update-graph message') and are counted as chunk failures, so "
-    "the job ends 'partial' instead of 'failed: lost the Dask scheduler'; a resume recomputes them "
-    "either way"))
+def test_attempts_lost_with_the_scheduler_are_not_chunk_failures(scene, tmp_path):
+    """The defect behind the intermittent failure below (about 1 run in 3): when the scheduler dies, the
+    client cancels every future in flight and, once closed, refuses submissions; the runner counted
+    these as chunk failures (retries, then failed chunks: a job ending 'partial'), and asked the lost
+    scheduler why (a call that blocked 30 s). Deterministic: chunks held in flight for a second, the
+    scheduler killed while they run, every retry allowed none (max_attempts 1)."""
+    from pointmill.service.runner import run_job
+    from pointmill.service.spec import JobSpec
+    from pointmill.service.store import ChunkState, MemoryLedger
+
+    root = scene
+    dask = DaskCLI(tmp_path)
+    spec = JobSpec.parse(job_spec(root / "cat.sqlite", tmp_path / "lost.zarr"))
+    ledger = MemoryLedger()
+    starts = Starts(dask.address)
+    out = {}
+    runner = threading.Thread(target=lambda: out.update(rep=run_job(
+        spec, scheduler=dask.address, ledger=ledger, chunk_fn=slow_chunk, max_attempts=1, scheduler_grace=5.0)))
+    try:
+        runner.start()
+        starts.wait_on(dask.worker_addresses["w0"], after=2)
+        starts.close()
+        t_kill = time.monotonic()
+        dask.kill(dask.scheduler)
+        runner.join(90)
+        took = time.monotonic() - t_kill
+        assert not runner.is_alive() and took < 60, took
+        rep = out["rep"]
+        assert rep.state.value == "failed" and f"lost the Dask scheduler {dask.address}" in rep.error, rep.error
+        assert rep.failed == 0 and rep.retries == 0 and not rep.failures, (rep.failed, rep.retries, rep.failures)
+        # the chunks in flight are recorded cancelled (a resume computes them), none failed
+        states = {r.state for r in ledger.lookup(list(ledger._rows)).values()}
+        assert ChunkState.FAILED not in states and ChunkState.CANCELLED in states, states
+        print(f"\nscheduler killed with chunks in flight: job failed {took:.1f} s later, no chunk failed, "
+              f"{rep.done + rep.empty} done")
+    finally:
+        dask.close()
+        runner.join(30)
+
+
 def test_pointmill_run_stops_with_a_clear_error_when_the_scheduler_dies(scene, tmp_path):
     root = scene
     dask = DaskCLI(tmp_path)
