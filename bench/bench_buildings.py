@@ -69,6 +69,8 @@ class Site:
     file_id: np.ndarray
     cell: float
     win: object
+    undecided: np.ndarray | None = None  # points whose vendor class is no decision (see vendor_undecided)
+    spacing: float = 0.0  # m, mean point spacing over the surveyed area (5 m cells holding points)
 
 
 def load_site(name: str, files, data: Path, own_dtm: bool = False) -> Site:
@@ -83,22 +85,23 @@ def load_site(name: str, files, data: Path, own_dtm: bool = False) -> Site:
     from pointmill.workers.chunk import PointChunk
     from pointmill.workers.pipeline import JobContext, process_points
 
-    cols = {k: [] for k in ("x", "y", "z", "c", "rn", "nr", "f")}
+    cols = {k: [] for k in ("x", "y", "z", "c", "rn", "nr", "f", "u")}
     for k, (f, unit) in enumerate(files):
         las = laspy.read(str(data / f))
         keep = ~np.asarray(las.withheld, bool) if "withheld" in las.point_format.dimension_names else None
         for key, v in (("x", las.x * unit), ("y", las.y * unit), ("z", las.z * unit), ("c", las.classification),
-                       ("rn", las.return_number), ("nr", las.number_of_returns)):
+                       ("rn", las.return_number), ("nr", las.number_of_returns), ("u", vendor_undecided(las))):
             v = np.asarray(v)
             cols[key].append(v if keep is None else v[keep])
         cols["f"].append(np.full(len(cols["x"][-1]), k, np.int16))
-    x, y, z, c, rn, nr, fid = (np.concatenate(cols[k]) for k in ("x", "y", "z", "c", "rn", "nr", "f"))
+    x, y, z, c, rn, nr, fid, undecided = (np.concatenate(cols[k]) for k in ("x", "y", "z", "c", "rn", "nr", "f", "u"))
     keep = ~np.isin(c, (7, 18))  # the reader drops the vendor's noise
     x, y, z, c, rn, nr, fid = (a[keep] for a in (x, y, z, c, rn, nr, fid))
     rn = np.maximum(rn, 1).astype(np.uint8)
     nr = np.maximum(nr, rn).astype(np.uint8)
     dens = len(x) / max(1.0, _occupied_area(x, y))
     cell = 0.5 if dens >= 4.0 else 1.0
+    spacing = 1.0 / math.sqrt(len(x) / max(1.0, _occupied_area(x, y, 5.0)))
     ox, oy = math.floor(x.min() / LP_CELL) * LP_CELL, math.floor(y.min() / LP_CELL) * LP_CELL
     tile = max(math.ceil((x.max() - ox) / LP_CELL), math.ceil((y.max() - oy) / LP_CELL)) * LP_CELL
     buffer = 30.0
@@ -124,39 +127,74 @@ def load_site(name: str, files, data: Path, own_dtm: bool = False) -> Site:
         grid = raster.dtm(win, chunk.x[g], chunk.y[g], chunk.z[g], margin=buffer, max_gap=1e4, max_fill=1e4).z
         out.classification = np.where(out.classification == 7, 7, np.where(g, 2, 1)).astype(np.uint8)
     hag = out.z - raster.sample_bilinear(win, grid, out.x, out.y)
-    return Site(name, [f for f, _ in files], out, hag, c.astype(np.uint8), fid, cell, win)
+    return Site(name, [f for f, _ in files], out, hag, c.astype(np.uint8), fid, cell, win, undecided[keep], spacing)
 
 
-def _occupied_area(x, y) -> float:
-    cx = np.floor(x - x.min()).astype(np.int64)
-    cy = np.floor(y - y.min()).astype(np.int64)
-    return float(len(np.unique(cx * (int(cy.max()) + 1) + cy)))
+def _occupied_area(x, y, g: float = 1.0) -> float:
+    cx = np.floor((x - x.min()) / g).astype(np.int64)
+    cy = np.floor((y - y.min()) / g).astype(np.int64)
+    return float(len(np.unique(cx * (int(cy.max()) + 1) + cy))) * g * g
 
 
-def vendor_mask(site: Site, params):
+def vendor_undecided(las) -> np.ndarray:
+    """Points to which the vendor gave no decision on "building or not".
+
+    IGN's building validation (lidar-prod) writes 214 for "unsure", and only ever
+    confirms or refutes the candidates of its rule-based step: a point it never saw stays
+    1 (unclassified) even where the vendor's own model, in its ``PredictedClassification``
+    dimension, says building (6). Those points are no reference either way."""
+    c = np.asarray(las.classification)
+    out = c == 214
+    if "PredictedClassification" in las.point_format.dimension_names:
+        out |= (c == 1) & (np.asarray(las["PredictedClassification"]) == 6)
+    return out
+
+
+def eval_window(site: Site, protocol: str):
+    """The raster window the masks are compared on: the site's base cell (protocol v1), or
+    (v2) a cell of at least the survey's mean point spacing (0.5, 1, 2.5 or 5 m)."""
+    from dataclasses import replace
+
+    if protocol == "v1":
+        return site.win
+    cell = next((c for c in (0.5, 1.0, 2.5, 5.0) if c >= site.spacing), 5.0)
+    return replace(site.win, cell=max(cell, site.win.cell))
+
+
+def vendor_mask(site: Site, params, protocol: str = "v1"):
+    """The vendor's building mask, and (v2) the cells whose point is undecided (else None)."""
     from pointmill.workers.buildings import object_rasters
 
     ch = site.chunk
+    win = eval_window(site, protocol)
     vendor_cls = np.where(ch.classification == 2, 2, site.vendor).astype(np.uint8)
-    return object_rasters(site.win, ch.x, ch.y, site.hag, vendor_cls, params, ch.return_number)[0]
+    ref = object_rasters(win, ch.x, ch.y, site.hag, vendor_cls, params, ch.return_number)[0]
+    if protocol == "v1" or site.undecided is None or not site.undecided.any():
+        return ref, None
+    both = np.where(site.undecided & (ch.classification != 2), 6, vendor_cls).astype(np.uint8)
+    alt = object_rasters(win, ch.x, ch.y, site.hag, both, params, ch.return_number)[0]
+    return ref, (alt > 0) & ~(ref > 0)
 
 
-def our_masks(site: Site, params, thresholds=None):
-    """Our building mask(s) (float rasters: >0 building, 0 not, NaN no data); a list when
-    ``thresholds`` is a list (one classification per candidate, from the same features)."""
+def our_masks(site: Site, params, thresholds=None, protocols=("v1",)):
+    """Our building mask(s) (float rasters: >0 building, 0 not, NaN no data), one per
+    protocol; a list of those when ``thresholds`` is a list (one classification per
+    candidate, from the same features)."""
     from pointmill.workers.buildings import classify_objects, object_rasters
 
     ch = site.chunk
     ours = classify_objects(ch, site.hag, params, thresholds)
     one = not isinstance(ours, list)
-    out = [object_rasters(site.win, ch.x, ch.y, site.hag, c, params, ch.return_number)[0]
-           for c in ([ours] if one else ours)]
+    out = [{pr: object_rasters(eval_window(site, pr), ch.x, ch.y, site.hag, c, params, ch.return_number)[0]
+            for pr in protocols} for c in ([ours] if one else ours)]
     return out[0] if one else out
 
 
-def scores(site: Site, mine, vend) -> list[dict]:
-    """Per file: IoU, precision, recall, median |Δλp| over its 25 m cells."""
-    win = site.win
+def scores(site: Site, mine, vend, protocol: str = "v1") -> list[dict]:
+    """Per file: IoU, precision, recall, median |Δλp| over its 25 m cells (``vend``: from
+    :func:`vendor_mask`; its undecided cells count in neither)."""
+    vend, skip = vend
+    win = eval_window(site, protocol)
     xs, ys = win.centres()
     X, Y = np.meshgrid(xs, ys)
     ch = site.chunk
@@ -166,6 +204,8 @@ def scores(site: Site, mine, vend) -> list[dict]:
         fx, fy = ch.x[sel], ch.y[sel]
         inside = (X >= fx.min()) & (X < fx.max()) & (Y >= fy.min()) & (Y < fy.max())
         ok = inside & np.isfinite(mine) & np.isfinite(vend)
+        if skip is not None:
+            ok &= ~skip
         bm, bv = (mine > 0) & ok, (vend > 0) & ok
         tp, fp, fn = (bm & bv).sum(), (bm & ~bv).sum(), (~bm & bv).sum()
         # λp over the 25 m cells mostly covered by data
@@ -178,7 +218,8 @@ def scores(site: Site, mine, vend) -> list[dict]:
         n_v = np.bincount(key[bv].ravel(), minlength=key.max() + 1)
         full = (n_ok >= 0.9 * (LP_CELL / win.cell) ** 2) & ((n_m > 0) | (n_v > 0))  # covered, with buildings
         dlp = np.abs(n_m[full] - n_v[full]) / n_ok[full]
-        out.append({"file": f, "cell": win.cell, "building_cells": int(bv.sum()),
+        out.append({"file": f, "cell": win.cell, "building_cells": int(bv.sum()), "protocol": protocol,
+                    "skipped_cells": int((inside & skip).sum()) if skip is not None else 0,
                     "iou": float(tp / max(1, tp + fp + fn)), "precision": float(tp / max(1, tp + fp)),
                     "recall": float(tp / max(1, tp + fn)), "lp_cells": int(full.sum()),
                     "lp_vendor": float(np.mean(n_v[full] / n_ok[full])) if full.any() else float("nan"),
@@ -203,12 +244,34 @@ def print_rows(rows, title):
               f"{r['recall']:6.3f} {r['lp_vendor']:6.3f} {r['lp_abs_median']:6.3f} {r['lp_cells']:5d}")
 
 
+def summary(rows) -> str:
+    ious = [r["iou"] for r in rows]
+    lps = [r["lp_abs_median"] for r in rows if np.isfinite(r["lp_abs_median"])]
+    return (f"median IoU over files {np.median(ious):.3f}, min {np.min(ious):.3f}; "
+            f"median |Δλp| {np.median(lps):.3f} ({len(lps)} files with covered 25 m cells)")
+
+
+def load_sites(data: Path, own_dtm: bool, cache: str | None) -> list[Site]:
+    """Every site, loaded (or read back from ``cache``: the noise and ground stages take minutes)."""
+    import pickle
+
+    path = Path(cache) / f"sites{'_own_dtm' if own_dtm else ''}.pkl" if cache else None
+    if path is not None and path.exists():
+        return pickle.loads(path.read_bytes())
+    sites = [load_site(name, files, data, own_dtm) for name, files in SITES.items()]
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_bytes(pickle.dumps(sites))
+    return sites
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", help="the shared sample data (default: $POINTMILL_SHARED_DATA or ../shared/data)")
     ap.add_argument("--cv", action="store_true", help="leave-one-site-out choice of the classifier's thresholds")
     ap.add_argument("--json", help="write the per-file figures here")
     ap.add_argument("--own-dtm", action="store_true", help="heights above the pipeline's DTM, not the vendor's ground")
+    ap.add_argument("--cache", help="keep the loaded sites (after the noise and ground stages) in this folder")
     args = ap.parse_args(argv)
     from pointmill.workers.morphology import MorphologyParams
 
@@ -217,34 +280,42 @@ def main(argv=None) -> int:
         print(f"no sample data at {data}")
         return 1
     t0 = time.perf_counter()
-    sites = [load_site(name, files, data, args.own_dtm) for name, files in SITES.items()]
+    sites = load_sites(data, args.own_dtm, args.cache)
     print(f"loaded {len(sites)} sites in {time.perf_counter() - t0:.0f} s")
-    p = MorphologyParams(use_classes=False)
-    rows = []
-    vend = {s.name: vendor_mask(s, p) for s in sites}
     for s in sites:
-        rows += scores(s, our_masks(s, p), vend[s.name])
-    print_rows(rows, "defaults (use_classes = false)")
-    ious = [r["iou"] for r in rows]
-    lps = [r["lp_abs_median"] for r in rows if np.isfinite(r["lp_abs_median"])]
-    print(f"median IoU over files {np.median(ious):.3f}, min {np.min(ious):.3f}; median |Δλp| {np.median(lps):.3f}")
-    out = {"defaults": rows}
+        print(f"  {s.name:<22s} mean point spacing {s.spacing:4.2f} m, base cell {s.win.cell} m, "
+              f"v2 cell {eval_window(s, 'v2').cell} m, undecided points {int(s.undecided.sum())}")
+    p = MorphologyParams(use_classes=False)
+    protocols = ("v1", "v2")
+    vend = {(s.name, pr): vendor_mask(s, p, pr) for s in sites for pr in protocols}
+    out = {}
+    mine = {s.name: our_masks(s, p, protocols=protocols) for s in sites}
+    for pr in protocols:
+        rows = [r for s in sites for r in scores(s, mine[s.name][pr], vend[s.name, pr], pr)]
+        print_rows(rows, f"defaults (use_classes = false), protocol {pr}")
+        print(summary(rows))
+        out[f"defaults_{pr}"] = rows
     if args.cv:
         from pointmill.workers.buildings import CANDIDATES
 
-        grid = {ci: {} for ci in range(len(CANDIDATES))}
+        grid = {(ci, pr): {} for ci in range(len(CANDIDATES)) for pr in protocols}
         for s in sites:
-            for ci, mine in enumerate(our_masks(s, p, list(CANDIDATES))):
-                grid[ci][s.name] = scores(s, mine, vend[s.name])
-        cv_rows = []
-        print("\nleave-one-site-out: the thresholds best on the other sites, scored on the held-out one")
-        for s in sites:
-            best = max(grid, key=lambda ci: np.mean([site_iou(grid[ci][o.name]) for o in sites if o is not s]))
-            r = grid[best][s.name]
-            cv_rows += r
-            print(f"  {s.name:<22s} candidate {best}: {CANDIDATES[best]}  held-out IoU {site_iou(r):.3f}")
-        print_rows(cv_rows, "held-out (cross-validated)")
-        out["cv"] = cv_rows
+            for ci, m in enumerate(our_masks(s, p, list(CANDIDATES), protocols)):
+                for pr in protocols:
+                    grid[ci, pr][s.name] = scores(s, m[pr], vend[s.name, pr], pr)
+        for pr in protocols:
+            cv_rows = []
+            print(f"\nleave-one-site-out, protocol {pr}: the thresholds best on the other sites (mean site IoU), "
+                  "scored on the held-out one")
+            for s in sites:
+                best = max(range(len(CANDIDATES)), key=lambda ci: np.mean(
+                    [site_iou(grid[ci, pr][o.name]) for o in sites if o is not s]))
+                r = grid[best, pr][s.name]
+                cv_rows += r
+                print(f"  {s.name:<22s} candidate {best}: {CANDIDATES[best]}  held-out IoU {site_iou(r):.3f}")
+            print_rows(cv_rows, f"held-out (cross-validated), protocol {pr}")
+            print(summary(cv_rows))
+            out[f"cv_{pr}"] = cv_rows
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
