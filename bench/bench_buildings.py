@@ -50,6 +50,11 @@ SITES = {
     "St Barthélemy": [("ign/St_Barth_RGAF09_UTM20N_IGN_1988_SB_subset_100m.laz", 1.0)],  # no CRS, UTM 20N by name
 }
 LP_CELL = 25.0
+FEATURE_RADII_MAX = (2.5, 4.0)  # the cross-validation's choices of MorphologyParams.feature_radius_max
+# synthetic towns (seed, pts/m²) in every training set of the cross-validation, never held out
+# nor reported in the medians: with one of the two real sparse sites held out, they are the
+# rest of the evidence on the thresholds that only act in sparse surveys
+SYNTHETIC = ((1, 0.3), (2, 0.3), (3, 1.0))
 
 
 def data_dir(arg: str | None) -> Path:
@@ -128,6 +133,33 @@ def load_site(name: str, files, data: Path, own_dtm: bool = False) -> Site:
         out.classification = np.where(out.classification == 7, 7, np.where(g, 2, 1)).astype(np.uint8)
     hag = out.z - raster.sample_bilinear(win, grid, out.x, out.y)
     return Site(name, [f for f, _ in files], out, hag, c.astype(np.uint8), fid, cell, win, undecided[keep], spacing)
+
+
+def synthetic_site(seed: int, density: float, size: float = 200.0) -> Site:
+    """A seeded synthetic town (flat and gabled roofs, trees with multiple returns;
+    pointmill.testing.synthetic) surveyed at ``density`` pts/m², with its true classes and
+    ground: a training site of the cross-validation that is never held out, the only
+    evidence on sparse surveys besides the two real ones."""
+    from pointmill.testing.synthetic import make_scene, sample_points
+    from pointmill.workers.chunk import PointChunk
+    from pointmill.workers.grids import RasterWindow
+
+    ox, oy = 500000.0, 5700000.0
+    scene = make_scene(seed=seed, bounds=(ox, oy, ox + size, oy + size), kind="urban")
+    pts = sample_points(scene, density=density, seed=seed)
+    truth = pts["classification"].astype(np.uint8)
+    ok = truth != 7
+    x, y, z, truth = pts["x"][ok], pts["y"][ok], pts["z"][ok], truth[ok]
+    rn, nr = pts["return_number"][ok].astype(np.uint8), pts["number_of_returns"][ok].astype(np.uint8)
+    hag = z - scene.terrain(x, y)
+    cls = np.where(truth == 2, 2, 1).astype(np.uint8)
+    chunk = PointChunk(x - ox, y - oy, z.astype(np.float64), cls, rn, nr, (ox, oy), (ox, oy, ox + size, oy + size),
+                       (ox, oy, ox + size, oy + size))
+    spacing = 1.0 / math.sqrt(len(x) / max(1.0, _occupied_area(x, y, 5.0)))
+    cell = 0.5 if density >= 4.0 else 1.0
+    win = RasterWindow(tile=size, cell=cell, buffer=0.0, origin=(ox, oy))
+    return Site(f"synthetic {density:g} pts/m² seed {seed}", [f"synthetic town, {density:g} pts/m², seed {seed}"],
+                chunk, hag, truth, np.zeros(len(x), np.int16), cell, win, np.zeros(len(x), bool), spacing)
 
 
 def _occupied_area(x, y, g: float = 1.0) -> float:
@@ -298,21 +330,30 @@ def main(argv=None) -> int:
     if args.cv:
         from pointmill.workers.buildings import CANDIDATES
 
-        grid = {(ci, pr): {} for ci in range(len(CANDIDATES)) for pr in protocols}
-        for s in sites:
-            for ci, m in enumerate(our_masks(s, p, list(CANDIDATES), protocols)):
-                for pr in protocols:
-                    grid[ci, pr][s.name] = scores(s, m[pr], vend[s.name, pr], pr)
+        cands = [(frm, ci) for frm in FEATURE_RADII_MAX for ci in range(len(CANDIDATES))]
+        grid = {(c, pr): {} for c in cands for pr in protocols}
+        synth = [synthetic_site(seed, dens) for seed, dens in SYNTHETIC]
+        for s in synth:
+            vend[s.name, "v1"], vend[s.name, "v2"] = vendor_mask(s, p, "v1"), vendor_mask(s, p, "v2")
+        for frm in FEATURE_RADII_MAX:
+            pf = MorphologyParams(use_classes=False, feature_radius_max=frm)
+            for s in sites + synth:
+                for ci, m in enumerate(our_masks(s, pf, list(CANDIDATES), protocols)):
+                    for pr in protocols:
+                        grid[(frm, ci), pr][s.name] = scores(s, m[pr], vend[s.name, pr], pr)
         for pr in protocols:
             cv_rows = []
-            print(f"\nleave-one-site-out, protocol {pr}: the thresholds best on the other sites (mean site IoU), "
-                  "scored on the held-out one")
+            print(f"\nleave-one-site-out, protocol {pr}: the feature_radius_max and thresholds best on the other "
+                  "sites (mean site IoU), scored on the held-out one")
             for s in sites:
-                best = max(range(len(CANDIDATES)), key=lambda ci: np.mean(
-                    [site_iou(grid[ci, pr][o.name]) for o in sites if o is not s]))
+                best = max(cands, key=lambda c: np.mean([site_iou(grid[c, pr][o.name]) for o in sites + synth
+                                                         if o is not s]))
                 r = grid[best, pr][s.name]
                 cv_rows += r
-                print(f"  {s.name:<22s} candidate {best}: {CANDIDATES[best]}  held-out IoU {site_iou(r):.3f}")
+                print(f"  {s.name:<22s} feature_radius_max {best[0]}, {CANDIDATES[best[1]]}  "
+                      f"held-out IoU {site_iou(r):.3f}")
+            for o in synth:
+                print(f"  (training only) {o.name}: IoU {site_iou(grid[best, pr][o.name]):.3f} with the last choice")
             print_rows(cv_rows, f"held-out (cross-validated), protocol {pr}")
             print(summary(cv_rows))
             out[f"cv_{pr}"] = cv_rows

@@ -59,6 +59,34 @@ def test_point_features_on_known_shapes():
         np.testing.assert_array_equal(g[key], f[key][perm], err_msg=key)
 
 
+def test_anchored_share_on_a_sparse_gable():
+    """The anchored plane keeps a roof face's points planar at a few points per face, where
+    one neighbour across the ridge spoils the least-squares plane; a crown stays scattered."""
+    rng = np.random.default_rng(4)
+    n = 400  # 0.3 pts/m² over a 20 x 60 m gable (pitch 35°) and a 60 m wide blob
+    u, v = rng.uniform(0, 20, n), rng.uniform(0, 60, n)
+    z = 10 + np.tan(np.radians(35)) * (10 - np.abs(u - 10)) + rng.normal(0, 0.02, n)
+    blob = rng.normal(0, 3.0, (n, 3)) + [100, 30, 12]
+    p = np.vstack([np.column_stack([u, v, z]), blob])
+    f = point_features(p[:, 0], p[:, 1], p[:, 2], np.zeros(len(p)), k=12, radius=4.0)
+    roof, crown = slice(0, n), slice(n, None)
+    ok = f["count"][roof] >= 5
+    assert ok.mean() > 0.9
+    a = f["anchored"][roof][ok]
+    assert np.all((a >= 0) & (a <= 1))
+    # the face's points: a majority of the others on one plane through the point, nearly always
+    assert np.mean(a >= 0.5) > 0.9, np.mean(a >= 0.5)
+    # ... where the least-squares plane (90 % inliers, curvature < 0.02) is found less often
+    ls = (f["inliers"][roof][ok] >= 0.9) & (f["curvature"][roof][ok] < 0.02)
+    assert np.mean(ls) < np.mean(a >= 0.5) - 0.1, (np.mean(ls), np.mean(a >= 0.5))
+    # away from the ridge and the eaves (a face's points only), every other neighbour is on the plane
+    inner = (np.abs(u - 10) > 4.5) & (np.abs(u - 10) < 5.5) & (v > 5) & (v < 55) & (f["count"][roof] >= 5)
+    assert inner.sum() > 5 and np.all(f["anchored"][roof][inner] == 1.0)
+    c = f["anchored"][crown][f["count"][crown] >= 5]
+    assert len(c) > 50 and np.median(c) < 0.35, np.median(c)
+    assert np.all(np.isnan(f["anchored"][f["count"] < 5]))
+
+
 def test_synthetic_city_classified_from_geometry(city):
     scene, pts, hag = city
     truth = pts["classification"]
@@ -133,6 +161,41 @@ def test_classification_is_seam_free(city):
             done[np.nonzero(sel)[0][mine]] = True
     assert done.all()
     assert (whole == 6).sum() > 10000
+
+
+def test_sparse_survey_classification_is_seam_free():
+    """At 0.3 pts/m² (the grown feature radius, the anchored planes) one chunk equals four."""
+    bounds = (500040.0, 5700000.0, 500160.0, 5700120.0)
+    scene = make_scene(seed=5, bounds=bounds, kind="urban")
+    pts = sample_points(scene, density=0.3, seed=5)
+    hag = pts["z"] - scene.terrain(pts["x"], pts["y"])
+    p = MorphologyParams(use_classes=False, feature_radius_max=4.0)
+    th = {"sparse_anchored_share": 0.5}
+    args = (np.ones(len(hag)), pts["return_number"], pts["number_of_returns"])
+    whole = classify_objects(chunk_of(pts["x"], pts["y"], pts["z"], *args, bounds[:2], 120.0), hag, p, th)
+    one = chunk_of(pts["x"], pts["y"], pts["z"], *args, bounds[:2], 120.0)
+    plain = classify_objects(one, hag, p, {"sparse_anchored_share": np.inf})
+    small = classify_objects(one, hag, MorphologyParams(use_classes=False, feature_radius_max=2.5),
+                             {"sparse_anchored_share": np.inf})
+    truth = pts["classification"] == 6
+    # at 4 m, one least-squares plane often spans both faces of a gable: the anchored planes
+    # find the roofs again, and more of them than within 2.5 m (0.869, 0.660, 0.848)
+    recall = [(c[truth] == 6).mean() for c in (whole, plain, small)]
+    assert recall[0] > recall[1] + 0.15 and recall[0] > recall[2] + 0.01, recall
+    buf = p.classify_radius()
+    tile = 60.0
+    done = np.zeros(len(hag), bool)
+    for ox in (500040.0, 500100.0):
+        for oy in (5700000.0, 5700060.0):
+            sel = ((pts["x"] >= ox - buf) & (pts["x"] < ox + tile + buf) & (pts["y"] >= oy - buf)
+                   & (pts["y"] < oy + tile + buf))
+            ch = chunk_of(pts["x"][sel], pts["y"][sel], pts["z"][sel], *(a[sel] for a in args), (ox, oy), tile, buf)
+            got = classify_objects(ch, hag[sel], p, th)
+            mine = ch.in_tile()
+            np.testing.assert_array_equal(got[mine], whole[np.nonzero(sel)[0][mine]])
+            done[np.nonzero(sel)[0][mine]] = True
+    assert done.all()
+    assert (whole == 6).sum() > 300
 
 
 def test_grid_kernels_match_scipy():
@@ -284,6 +347,6 @@ def test_classifier_on_other_surveys():
     p = MorphologyParams(use_classes=False)
     for name, floor in (("St Barthélemy", 0.88), ("laspy EPSG:6880", 0.88), ("PDAL sample_c", 0.98)):
         site = bb.load_site(name, bb.SITES[name], DATA)
-        (row,) = bb.scores(site, bb.our_masks(site, p), bb.vendor_mask(site, p))
+        (row,) = bb.scores(site, bb.our_masks(site, p)["v1"], bb.vendor_mask(site, p))
         assert row["iou"] >= floor, (name, row)
         assert row["precision"] >= 0.93 and row["recall"] >= 0.9, (name, row)

@@ -13,18 +13,22 @@ others are classified from local geometry:
    λ1 ≥ λ2 ≥ λ3 and normal. The cell's single-return points are *planar* when the change
    of curvature (normal variation) λ3 / (λ1 + λ2 + λ3) is small and at least 90 % of the
    neighbours lie within 0.1 m of the fitted plane (points of multi-return pulses are
-   never planar). One query per square metre instead of one per point keeps the
+   never planar). Where the survey is too sparse for ``knn`` points within
+   ``feature_radius`` (the radius grew), a few points per roof face, they are also planar
+   when a plane through the point and two neighbours (sloping at most 60°) holds at least
+   ``sparse_anchored_share`` of the other neighbours: one neighbour across a ridge spoils
+   a least-squares plane, not this. One query per square metre instead of one per point keeps the
    stage cheap (about a tenth of the queries at 10–20 pts/m²) and gave the same building
    mask on the IGN tiles (IoU 0.939 against 0.938 with every point queried). Cells where
    the vote below cannot pass whatever their planarity (multi-return pulses dominate
    every window they are in) are not queried at all. Planarity (λ2 − λ3)/λ1 and
    scattering λ3/λ1 are available per point too (:func:`point_features`).
 2. **Neighbourhood vote.** On a 0.5 m grid (multiples of 0.5 m), a point is a building
-   *candidate* when at least 20 % of the elevated points within ``vote_radius`` m
+   *candidate* when at least 25 % of the elevated points within ``vote_radius`` m
    (horizontally) are planar and less than 70 % of them belong to multi-return pulses
    (vegetation gives multiple returns, roofs one).
 3. **Opening.** Candidates survive only within ``opening_radius`` m of a *core* cell,
-   where candidates make at least 80 % of all the points (ground included) within
+   where candidates make at least 70 % of all the points (ground included) within
    ``opening_radius``: objects narrower than about twice that (hedges, vehicles, the odd
    flat crown) are not buildings.
 
@@ -67,9 +71,10 @@ _FEATURE_GRID = 1.0  # m, one feature query per cell (likewise)
 _DENSITY_WINDOW = 2  # feature cells on each side over which the survey density is counted
 # thresholds of the vote and the opening, chosen by leave-one-site-out cross-validation over
 # every vendor-classified sample (bench/bench_buildings.py --cv): the candidates and the default
-CANDIDATES = tuple({"min_planar_share": a, "max_multi_share": b, "core_share": c}
-                   for a in (0.2, 0.25, 0.3) for b in (0.6, 0.7, 0.8) for c in (0.7, 0.8))
-THRESHOLDS = {"min_planar_share": 0.2, "max_multi_share": 0.7, "core_share": 0.7}
+CANDIDATES = tuple({"min_planar_share": a, "max_multi_share": b, "core_share": c, "sparse_anchored_share": d}
+                   for a in (0.2, 0.25, 0.3) for b in (0.6, 0.7, 0.8) for c in (0.7, 0.8)
+                   for d in (math.inf, 0.5, 0.25, 0.0))
+THRESHOLDS = {"min_planar_share": 0.25, "max_multi_share": 0.7, "core_share": 0.7, "sparse_anchored_share": 0.25}
 
 
 # ----------------------------------------------------------------------------- classification
@@ -304,23 +309,37 @@ def classify_objects(chunk: PointChunk, height_above_ground: np.ndarray, params,
     nb = np.nonzero((_box_sum(queried.reshape(FH, FW), reach) > 0).ravel()[ffE])[0]
     pos = np.full(len(E), -1, np.int64)
     pos[nb] = np.arange(len(nb))
-    f = _features(x[E[nb]], y[E[nb]], z[E[nb]], multi[nb], pos[ri], params.knn, radii, _PLANE_TOL)
+    # where the survey is too sparse for knn points within feature_radius, a few points per
+    # roof face: the plane through the point and two neighbours that holds most of the others
+    sparse = radii > params.feature_radius + 1e-9
+    if not any(math.isfinite(t["sparse_anchored_share"]) for t in th):
+        sparse[:] = False
+    f = _features(x[E[nb]], y[E[nb]], z[E[nb]], multi[nb], pos[ri], params.knn, radii, _PLANE_TOL, sparse)
     rep_planar = (f[:, 5] >= _MIN_INLIERS) & (f[:, 7] < _MAX_CURVATURE)  # NaN (< 3 neighbours): not planar
-    cell_planar = np.zeros(FW * FH, bool)
-    cell_planar[ffE[ri[rep_planar]]] = True
-    planar = single & cell_planar[ffE]
-    planar = np.where(tb, cls[E] == CLASS_BUILDING, planar)
+    anchored = f[:, 8]  # NaN where not sparse
+    share_planar_of = {}
+
+    def planar_share(t_sparse):
+        if t_sparse not in share_planar_of:
+            with np.errstate(invalid="ignore"):
+                rp = rep_planar | (anchored >= t_sparse)  # NaN: no
+            cell_planar = np.zeros(FW * FH, bool)
+            cell_planar[ffE[ri[rp]]] = True
+            planar = np.where(tb, cls[E] == CLASS_BUILDING, single & cell_planar[ffE])
+            n_planar = np.bincount(fE, weights=planar.astype(np.float64), minlength=W * H).reshape(H, W)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                share_planar_of[t_sparse] = np.where(se > 0, _box_sum(n_planar, rv) / se, 0.0)
+        return share_planar_of[t_sparse]
 
     # 2. vote over vote_radius (square window), 3. opening over opening_radius (disc)
-    n_planar = np.bincount(fE, weights=planar.astype(np.float64), minlength=W * H).reshape(H, W)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        share_planar = np.where(se > 0, _box_sum(n_planar, rv) / se, 0.0)
     veg = veg_class(hag[E], params)
     t = todo[E]
     out = []
     for thr in th:
-        cand_cell = (share_planar >= thr["min_planar_share"]) & (share_multi < thr["max_multi_share"])
-        cand = cand_cell.ravel()[fE] | (tb & (cls[E] == CLASS_BUILDING))
+        share_planar = planar_share(float(thr["sparse_anchored_share"]))
+        multi_ok = (share_multi < thr["max_multi_share"]).ravel()[fE]
+        cand = multi_ok & (share_planar >= thr["min_planar_share"]).ravel()[fE]
+        cand |= tb & (cls[E] == CLASS_BUILDING)
         cand &= ~(tb & (cls[E] != CLASS_BUILDING))
         n_cand = np.bincount(fE, weights=cand.astype(np.float64), minlength=W * H).reshape(H, W)
         if params.opening_radius > 0:

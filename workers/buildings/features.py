@@ -15,6 +15,8 @@ _MIN_INLIERS = 0.9
 _MAX_CURVATURE = 0.02
 _REFITS = 2  # refits of a feature plane on its inliers
 _BLOCK = 1 << 16  # queries per neighbour search
+_ANCHOR_MIN_NZ = 0.5  # the anchored planes (see _anchored_share) slope at most 60°: roofs, not facades
+_NCOL = 9
 
 
 # ----------------------------------------------------------------------------- features
@@ -62,15 +64,17 @@ def _sym3_eig(a00, a01, a02, a11, a12, a22):
 
 
 @numba.njit(cache=True, nogil=True)
-def _covariance_features(x, y, z, multi, nbr, count, tol, out):
+def _covariance_features(x, y, z, multi, nbr, count, tol, anchor, out):
     """Covariance features of each query's neighbours (row o of ``nbr``, ``count[o]`` of them,
     in rank order) into row o of ``out``; its columns: count, λ1, λ2, λ3, normal z, inlier
-    share, multi-return share, curvature. The plane is refitted twice on the neighbours
-    within 2·``tol`` of it, so that a point near a ridge gets its roof face's plane rather
-    than the compromise across both faces."""
+    share, multi-return share, curvature, anchored share (:func:`_anchored_share`). The
+    plane is refitted twice on the neighbours within 2·``tol`` of it, so that a point near
+    a ridge gets its roof face's plane rather than the compromise across both faces. The
+    anchored share only where ``anchor[o]`` (NaN elsewhere)."""
     for o in range(nbr.shape[0]):
         m = count[o]
         out[o, 0] = m
+        out[o, 8] = _anchored_share(x, y, z, nbr[o], m, tol) if anchor[o] else np.nan
         if m < 3:
             for t in range(1, 8):
                 out[o, t] = np.nan
@@ -152,6 +156,37 @@ def _covariance_features(x, y, z, multi, nbr, count, tol, out):
         out[o, 5] = inl / m
 
 
+@numba.njit(cache=True, nogil=True)
+def _anchored_share(x, y, z, row, m, tol):
+    """Best share of the other neighbours within ``tol`` of a plane through the query point
+    (rank 0 of ``row``) and two of its neighbours, among planes sloping at most 60°.
+
+    The three points that define a plane are not counted: (inliers − 3) / (m − 3), NaN
+    below 5 neighbours. Robust where a least-squares plane is not: at a few points per
+    roof face (sparse surveys) one neighbour across a ridge spoils the fit, not this."""
+    if m < 5:
+        return np.nan
+    q = row[0]
+    best = 0
+    for a in range(1, m):
+        ja = row[a]
+        ax, ay, az = x[ja] - x[q], y[ja] - y[q], z[ja] - z[q]
+        for b in range(a + 1, m):
+            jb = row[b]
+            bx, by, bz = x[jb] - x[q], y[jb] - y[q], z[jb] - z[q]
+            nx, ny, nz = ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx
+            nn = math.sqrt(nx * nx + ny * ny + nz * nz)
+            if nn <= 1e-9 or abs(nz) < _ANCHOR_MIN_NZ * nn:
+                continue  # (nearly) collinear, or steeper than a roof
+            inl = 0
+            for t in range(1, m):
+                j = row[t]
+                if t != a and t != b and abs((x[j] - x[q]) * nx + (y[j] - y[q]) * ny + (z[j] - z[q]) * nz) < tol * nn:
+                    inl += 1
+            best = max(best, inl)
+    return best / (m - 3)
+
+
 def point_features(x, y, z, multi, k: int = 16, radius: float = 1.5, tol: float = _PLANE_TOL,
                    query: np.ndarray | None = None) -> dict:
     """Covariance features of each point's ``k`` nearest neighbours within ``radius`` m (3-D).
@@ -160,37 +195,41 @@ def point_features(x, y, z, multi, k: int = 16, radius: float = 1.5, tol: float 
     ``l2``, ``l3`` (eigenvalues, descending), ``planarity`` (λ2 − λ3)/λ1, ``scattering``
     λ3/λ1, ``linearity`` (λ1 − λ2)/λ1, ``curvature`` λ3/(λ1+λ2+λ3) (normal variation),
     ``normal_z`` (|nz|, 1 = horizontal plane), ``inliers`` (share of the neighbours within
-    ``tol`` of the fitted plane), ``multi`` (share of them from multi-return pulses). NaN
+    ``tol`` of the fitted plane), ``multi`` (share of them from multi-return pulses),
+    ``anchored`` (the best share of the other neighbours within ``tol`` of a plane through the
+    point and two neighbours, sloping at most 60°: NaN below 5 neighbours). NaN
     where fewer than 3 neighbours, or for points outside ``query`` (a boolean mask: the
     points whose features are wanted; all points serve as neighbours). The neighbours
     are chosen by (distance, position) (:class:`workers.knn.Neighbours`), so the result for a
     point does not depend on the order or on points beyond ``radius``.
     """
     n = len(x)
-    out = np.full((n, 8), np.nan)
+    out = np.full((n, _NCOL), np.nan)
     q = np.nonzero(np.ones(n, np.bool_) if query is None else np.asarray(query, np.bool_))[0]
     out[q] = _features(x, y, z, multi, q, k, radius, tol)
     return _feature_dict(out)
 
 
-def _features(x, y, z, multi, query_idx, k: int, radius, tol: float) -> np.ndarray:
+def _features(x, y, z, multi, query_idx, k: int, radius, tol: float, anchor=None) -> np.ndarray:
     """The raw features (columns of :func:`_covariance_features`) of the points ``query_idx``,
     each within ``radius`` (one value, or one per query point), from their neighbours in
-    :class:`workers.knn.Neighbours`' (distance, position) order."""
+    :class:`workers.knn.Neighbours`' (distance, position) order; the anchored share only
+    for the queries where ``anchor`` (a boolean per query; default all)."""
     x = np.asarray(x, np.float64)
     y = np.asarray(y, np.float64)
     z = np.asarray(z, np.float64)
     n = len(x)
-    res = np.full((len(query_idx), 8), np.nan)
+    res = np.full((len(query_idx), _NCOL), np.nan)
     if n == 0 or len(query_idx) == 0:
         return res
     radii = np.ascontiguousarray(np.broadcast_to(np.asarray(radius, np.float64), (len(query_idx),)))
     multi = np.ascontiguousarray(multi, np.float64)
+    anchor = np.ones(len(query_idx), np.bool_) if anchor is None else np.ascontiguousarray(anchor, np.bool_)
     nb = Neighbours(x, y, z, int(k), cell=max(float(radii.min()) / 3.0, 0.25))  # cells of a third of the radius
     for b in range(0, len(query_idx), _BLOCK):  # neighbour lists of a block at a time: bounded memory
         sl = slice(b, b + _BLOCK)
         idx, count = nb.within(query_idx[sl], radii[sl])
-        _covariance_features(nb.x, nb.y, nb.z, multi, idx, count, float(tol), res[sl])
+        _covariance_features(nb.x, nb.y, nb.z, multi, idx, count, float(tol), anchor[sl], res[sl])
     return res
 
 
@@ -209,4 +248,5 @@ def _feature_dict(out: np.ndarray) -> dict:
             "normal_z": out[:, 4],
             "inliers": out[:, 5],
             "multi": out[:, 6],
+            "anchored": out[:, 8],
         }

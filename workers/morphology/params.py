@@ -44,7 +44,7 @@ class MorphologyParams(BaseModel):
     knn: int = Field(12, ge=4, le=64, description="neighbours (at most) in the covariance features of a point")
     feature_radius: float = Field(1.5, gt=0, le=10, description="neighbours further than this (m, 3-D) are "
                                                                 "left out of a point's covariance features")
-    feature_radius_max: float = Field(2.5, gt=0, le=10, description="where the survey is too sparse to hold knn "
+    feature_radius_max: float = Field(4.0, gt=0, le=10, description="where the survey is too sparse to hold knn "
                                                                     "points within feature_radius, the radius grows "
                                                                     "up to this (m)")
     vote_radius: float = Field(2.0, gt=0, le=10, description="a point is a building candidate when enough of the "
@@ -110,7 +110,7 @@ class MorphologyParams(BaseModel):
         """How far (m) the class of a point depends on other points (:func:`workers.buildings.classify_objects`).
 
         Up to ``feature_radius_max`` m for covariance features (their radius depends on
-        the density of the 5 × 5 m around: 2.5 m), taken at one point per 1 m cell (up to
+        the density of the 5 × 5 m around: 4 m), taken at one point per 1 m cell (up to
         √2 m away), then ``vote_radius`` m for the vote and twice ``opening_radius`` for
         the opening, each on a 0.5 m grid (0.5 m of discretisation each).
         """
