@@ -1,20 +1,27 @@
 """Building detection without vendor classes (``use_classes = false``) against every vendor-classified file.
 
-    python bench/bench_buildings.py [--data DIR] [--cv] [--json out.json]
+    python bench/bench_buildings.py [--data DIR] [--cv] [--json out.json] [--cache DIR]
 
 Every file of ../shared/data with buildings (ASPRS class 6) and a usable CRS, grouped by
 site (contiguous tiles are processed together, as one chunk). Each file is read, scaled
 to metres (feet files), stripped of its classes (everything becomes class 1: a raw
 cloud), and run through the pipeline's noise and ground stages (SMRF, ``urban`` preset)
 and DTM; then the geometric classifier (workers.buildings.classify_objects) gives the
-points their classes, and object_rasters the building mask at the base cell (0.5 m, or
-1 m below 4 pts/m²). The reference is the same mask made from the vendor's classes with
-the same heights above ground. Per file: IoU, precision, recall of the building cells,
-and the median |Δλp| over the 25 m cells the data covers that hold buildings.
+points their classes, and object_rasters the building mask. The reference is the same
+mask made from the vendor's classes with the same heights above ground. Per file: IoU,
+precision, recall of the building cells, and the median |Δλp| over the 25 m cells the
+data covers that hold buildings. Two protocols:
 
-``--cv`` cross-validates the classifier's choice of thresholds by site: for each site,
-the candidate (workers.buildings.CANDIDATES) with the best mean IoU over the *other*
-sites is chosen and scored on the held-out one.
+- ``v1``: the base cell (0.5 m, or 1 m below 4 pts/m²), every cell with data.
+- ``v2``: a cell of at least the mean point spacing (0.5, 1, 2.5 or 5 m), and cells whose
+  reference point the vendor left undecided count in neither (:func:`vendor_undecided`:
+  IGN's lidar-prod "unsure", and class 1 points its own model calls building).
+
+``--cv`` cross-validates the classifier's ``feature_radius_max`` (FEATURE_RADII_MAX) and
+thresholds (workers.buildings.CANDIDATES) by site: for each site, the choice with the best
+mean IoU over the *other* sites (and the synthetic towns of SYNTHETIC, always in
+training) is scored on the held-out one. ``--cache`` keeps the loaded sites (the noise
+and ground stages take minutes).
 """
 from __future__ import annotations
 
