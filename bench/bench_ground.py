@@ -17,6 +17,7 @@ points, interpolated at the vendor's ground points: median and 95th percentile o
     python bench/bench_ground.py --groups isprs --json results.json
     python bench/bench_ground.py --speed-only          # 1 M synthetic points per filter
     python bench/bench_ground.py --loo                 # leave-one-out choice among methods/presets
+    python bench/bench_ground.py --ablate isprs/samp52-utm.laz   # smrf urban, one preset value at a time
 
 ``--loo``: every vendor-classified file with class 2 (LOO_FILES: the ISPRS samples, IGN
 LiDAR HD, lasR/lidR/pyfor forests, PDAL/laspy samples; 30 files) is filtered, after the
@@ -253,6 +254,50 @@ def loo(out=sys.stdout, methods=("smrf", "pmf", "csf", "ptin"), sets=None):
     return rows
 
 
+def ablate(path, preset="urban", out=sys.stdout):
+    """smrf with ``preset``, then with each of its values put back to PDAL's default, on one
+    hand-labelled file: which of the preset's values makes its errors, and where its Type I
+    errors (ground rejected) lie: the relief (max − min z) of the true ground within 3 m
+    of each, against that of every true ground point."""
+    from scipy.spatial import cKDTree
+
+    from pointmill.workers.ground import classify_ground, resolve
+    from pointmill.workers.ground.evaluate import score
+    from pointmill.workers.noise import NoiseParams, classify_noise
+
+    d = _load(DATA / path)
+    k = ~classify_noise(d["x"], d["y"], d["z"], NoiseParams())
+    truth = d["cls"] == 2
+    base, default = resolve("smrf", preset), resolve("smrf")
+    changed = [f for f in type(base).model_fields if getattr(base, f) != getattr(default, f)]
+    tree = cKDTree(np.column_stack([d["x"][truth], d["y"][truth]]))
+    gz = d["z"][truth]
+
+    def relief(sel):
+        idx = tree.query_ball_point(np.column_stack([d["x"][sel], d["y"][sel]]), 3.0)
+        r = np.array([np.ptp(gz[i]) if len(i) > 1 else np.nan for i in idx])
+        return np.nanmedian(r) if len(r) else float("nan")
+
+    print(f"{path}: smrf '{preset}' ({', '.join(f'{f}={getattr(base, f)}' for f in changed)}), PDAL defaults "
+          f"({', '.join(f'{f}={getattr(default, f)}' for f in changed)})", file=out)
+    print(f"median relief of the true ground within 3 m: {relief(truth):.2f} m over all its points", file=out)
+    trials = [(preset, {})] + [(f"{preset}, {f}={getattr(default, f)}", {f: getattr(default, f)}) for f in changed]
+    trials.append(("PDAL defaults", {f: getattr(default, f) for f in changed}))
+    from pointmill.workers.ground import METHODS
+
+    trials += [(f"preset {name}", None) for name in METHODS["smrf"].presets if name != preset]
+    for label, upd in trials:
+        params = base.model_copy(update=upd) if upd is not None else resolve("smrf", label.split()[1])
+        gm = np.zeros(len(truth), bool)
+        gm[k] = classify_ground(d["x"][k], d["y"][k], d["z"][k], "smrf", params, classification=d["cls"][k],
+                                return_number=d["rn"][k], number_of_returns=d["nr"][k])
+        sc = score(gm, truth)
+        t1 = truth & ~gm
+        print(f"  {label:<28s} Type I {100 * sc.type1:5.2f} %  Type II {100 * sc.type2:5.2f} %  total "
+              f"{100 * sc.total:5.2f} %  ({int(t1.sum())} ground points rejected, median relief around them "
+              f"{relief(t1):.2f} m)", file=out)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--methods", nargs="+", default=["smrf", "pmf", "csf", "ptin"])
@@ -262,7 +307,12 @@ def main(argv=None):
     ap.add_argument("--json", metavar="FILE", help="also write every row as JSON")
     ap.add_argument("--speed-only", action="store_true", help="only the 1 M point synthetic speed test")
     ap.add_argument("--loo", action="store_true", help="leave-one-out choice among the methods' defaults and presets")
+    ap.add_argument("--ablate", metavar="FILE", help="smrf urban on one hand-labelled file (under the data folder), "
+                                                     "each of the preset's values put back to the default in turn")
     a = ap.parse_args(argv)
+    if a.ablate:
+        ablate(a.ablate)
+        return 0
     if a.loo:
         rows = loo(methods=a.methods, sets=None if a.sets == DEFAULT_SETS else a.sets)
         if a.json:
