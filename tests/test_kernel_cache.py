@@ -33,21 +33,67 @@ def test_a_private_folder_only_when_numba_could_cache_nowhere():
     assert mine == {"NUMBA_CACHE_DIR": "/data/cache"}
 
 
+# Copies the cache entries of every kernel but the listed ones into the cache a child process uses
+# (NUMBA_CACHE_DIR), then warms up there: what it compiles, what it reaches, what it says.
+_PARTIAL_WARM = """
+import json, shutil, sys
+from pathlib import Path
+from pointmill.service.warmup import cache_is_warm, coverage, kernels, warm
+src, drop = json.loads(sys.argv[1]), set(json.loads(sys.argv[2]))
+for m, n, d in kernels():
+    if f"{m}.{n}" in drop or f"{m}.{n}" not in src:
+        continue
+    dst = Path(d._cache._cache_path)
+    dst.mkdir(parents=True, exist_ok=True)
+    prefix = d._cache._cache_file._index_name[:-len(".nbi")]
+    for f in Path(src[f"{m}.{n}"]).glob(prefix + ".*"):
+        shutil.copy2(f, dst / f.name)
+said = []; cold = cache_is_warm(); r = warm(announce=said.append); compiled, missing = coverage()
+# coverage() follows one call (it is meant for a cold cache, where callees compile with their
+# callers); kernels loaded from the cache give their callees no signatures: follow calls to the end
+ks = kernels(); reached = set(compiled)
+while True:
+    more = {f"{m}.{n}" for m, n, d in ks if f"{m}.{n}" not in reached and any(
+        f"{m2}.{n2}" in reached and n in d2.py_func.__code__.co_names for m2, n2, d2 in ks if m2 == m and d2 is not d)}
+    if not more:
+        break
+    reached |= more
+print(json.dumps({'cold_check': cold, 'kernels': r.kernels, 'compiled': r.compiled, 'said': said,
+                  'in_process': len(compiled), 'missing': [k for k in missing if k not in reached],
+                  'warm_after': cache_is_warm()}))
+"""
+
+
 @pytest.mark.cluster
-@pytest.mark.slow
-def test_warmup_compiles_every_kernel_once_then_the_cache_is_warm(tmp_path):
-    """A fresh cache: cold, then one warm-up compiles every kernel; a second process finds it warm
-    and compiles nothing."""
+def test_warmup_compiles_what_the_cache_lacks_reaches_every_kernel_then_the_cache_is_warm(tmp_path):
+    """A cache that lacks some kernels (a fresh clone lacks all of them): cold; one warm-up
+    compiles exactly those, reaches every kernel and says so once; a second process finds the
+    cache warm and compiles nothing. (Compiling all 65 from nothing costs a minute of CPU; the
+    newcomer script, bench/newcomer.sh, times that case from a fresh clone.)"""
+    from pointmill.service.warmup import _cached, _magic, kernels, warm
+
+    warm()  # this process's cache holds every kernel (compiling only on a cold checkout)
+    magic = _magic()
+    ks = kernels()
+    src = {f"{m}.{n}": d._cache._cache_path for m, n, d in ks if _cached(d, magic)}
+    # three kernels, of three modules, that neither call nor are called by another kernel
+    names = {n for _, n, _ in ks}
+    called = {name for _, _, d in ks for name in d.py_func.__code__.co_names}
+    drop = []
+    for m, n, d in ks:
+        if (f"{m}.{n}" in src and n not in called and not names & set(d.py_func.__code__.co_names)
+                and all(not x.startswith(m + ".") for x in drop)):
+            drop.append(f"{m}.{n}")
+    drop = drop[:3]
+    assert len(drop) == 3 and len(src) >= 50, (drop, len(src))
     env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp_path / "numba")}
-    code = ("import json; from pointmill.service.warmup import cache_is_warm, coverage, warm\n"
-            "said = []; cold = cache_is_warm(); r = warm(announce=said.append); compiled, missing = coverage()\n"
-            "print(json.dumps({'cold_check': cold, 'kernels': r.kernels, 'compiled': r.compiled, 'said': said,"
-            " 'in_process': len(compiled), 'missing': missing, 'warm_after': cache_is_warm()}))")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=1200)
+    out = subprocess.run([sys.executable, "-c", _PARTIAL_WARM, json.dumps(src), json.dumps(drop)], env=env,
+                         capture_output=True, text=True, timeout=1200)
     assert out.returncode == 0, out.stderr[-3000:]
     first = json.loads(out.stdout.strip().splitlines()[-1])
     assert first["cold_check"] is False and first["warm_after"] is True
-    assert first["missing"] == [] and first["kernels"] >= 50 and first["compiled"] == first["in_process"]
+    assert first["kernels"] == len(ks) >= 50 and first["compiled"] == len(drop), (first, drop)
+    assert first["missing"] == [], first  # every kernel reached (run, or compiled into a caller that ran)
     assert first["said"] == ["compiling kernels (first run only)"]  # what the demo and `pointmill run` print
     again = subprocess.run([sys.executable, "-m", "pointmill.service.cli", "warmup", "--json"], env=env,
                            capture_output=True, text=True, timeout=600)
