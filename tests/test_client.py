@@ -42,7 +42,10 @@ def dask_client():
 
 
 def fake_prepare(spec):
-    """name = "N" or "N:SLEEP" chunks; tiles written as .npy files into the output folder."""
+    """name = "N" or "N:SLEEP" chunks; tiles written as .npy files beside the output (``fake_tiles``).
+
+    The output itself is an empty Zarr group: files that are not Zarr's inside it would be
+    listed (with a ZarrUserWarning each) when the job consolidates the mosaic's metadata."""
     n, _, sleep = (spec.name or "4").partition(":")
     out = Path(spec.output)
     out.mkdir(parents=True, exist_ok=True)
@@ -50,7 +53,15 @@ def fake_prepare(spec):
     (out / "zarr.json").write_text('{"zarr_format": 3, "node_type": "group", "attributes": {"pointmill:layout": {}}}')
     if spec.name == "broken":
         raise RuntimeError("catalogue is corrupt")
-    return FakePrepared(tasks_for(int(n), sleep=float(sleep or 0)), out)
+    return FakePrepared(tasks_for(int(n), sleep=float(sleep or 0)), fake_tiles(out))
+
+
+def fake_tiles(output) -> Path:
+    """Where :func:`fake_prepare`'s chunks write their tiles: a plain folder beside the mosaic."""
+    out = Path(output)
+    folder = out.with_name(out.name + ".tiles")
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder
 
 
 def make_service(tmp_path, dask_client, **kw):
@@ -85,7 +96,7 @@ def test_submit_wait_with_progress_and_report(running, tmp_path):
     rep = job.report()
     assert rep["state"] == "succeeded" and rep["done"] == 6 and rep["job_id"] == job.id
     for t in tasks_for(6):
-        assert np.all(np.load(tmp_path / "out.zarr" / f"{t.key}.npy") == t.value)
+        assert np.all(np.load(fake_tiles(tmp_path / "out.zarr") / f"{t.key}.npy") == t.value)
     assert [j.id for j in c.jobs()] == [job.id]
     assert [j.id for j in c.jobs(state="succeeded")] == [job.id] and c.jobs(state="running") == []
     assert all(ch["attempts"] == 1 and ch["state"] == "done" for ch in job.chunks())
@@ -136,7 +147,7 @@ def test_cancel_a_running_job(running, tmp_path):
     done = [ch for ch in job.chunks("done")]
     assert 1 <= len(done) < 40
     for ch in done:  # the chunks written before the cancel are intact
-        assert np.all(np.load(tmp_path / "out.zarr" / f"{ch['key']}.npy") == float(ch["fingerprint"][2:]))
+        assert np.all(np.load(fake_tiles(tmp_path / "out.zarr") / f"{ch['key']}.npy") == float(ch["fingerprint"][2:]))
     # the output is free again (and, now that it exists, writing into it takes an explicit mode)
     with pytest.raises(SpecRejected, match="mode = 'full' writes a new one only"):
         c.submit(spec(tmp_path, "1"))
