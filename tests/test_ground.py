@@ -73,7 +73,10 @@ def test_total_error_steep_forest(steep, method):
 
 # -- seam-free --------------------------------------------------------------------------
 
-@pytest.mark.parametrize("method,preset", [(m, None) for m in FILTERS] + [("smrf", "urban")])
+# CSF's 173 m neighbourhood makes each of the nine chunks the whole 300 m scene, and its cost is per
+# cloth cell, not per point: 10 cloth simulations, 13 s on the 2-core machine
+@pytest.mark.parametrize("method,preset", [pytest.param(m, None, marks=[pytest.mark.slow] if m == "csf" else [])
+                                           for m in FILTERS] + [("smrf", "urban")])
 def test_one_chunk_equals_nine(method, preset):
     """Seam-free: 1 chunk and 9 chunks (each buffered by the filter's neighbourhood) agree
     point by point; also for ``urban``, the README's city recommendation (window 30 m)."""

@@ -164,6 +164,7 @@ def test_every_overview_cell_of_every_layer_is_the_reduction_of_its_children(tmp
             assert np.isfinite(want).any() or layer.nodata is not None
 
 
+@pytest.mark.slow  # three overview builds of 120 small Zarr arrays: 5-8 s
 def test_only_the_chunks_above_changed_tiles_are_rebuilt(tmp_path):
     layout, w = _synthetic_mosaic(tmp_path / "m.zarr")
     update_overviews(tmp_path / "m.zarr")
