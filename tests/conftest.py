@@ -27,7 +27,7 @@ SLOW_S = 5.0
 _ROOTS = tuple({str(SHARED_DATA), os.path.realpath(SHARED_DATA)})
 _state = {"item": None, "thread": None}
 _violations: dict[str, list[str]] = {}
-_durations: dict[str, float] = {}
+_durations: dict[str, list] = {}  # nodeid -> [seconds, has a cost marker]
 
 
 def shared(*parts) -> Path:
@@ -122,7 +122,6 @@ def pytest_runtest_protocol(item, nextitem):
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_makereport(item, call):
     outcome = yield
-    _durations[item.nodeid] = _durations.get(item.nodeid, 0.0) + call.duration
     if call.when == "teardown":
         problems = _violations.pop(item.nodeid, None)
         rep = outcome.get_result()
@@ -147,17 +146,17 @@ def cost_guard():
     return Guard()
 
 
+def pytest_runtest_logreport(report):
+    """Each phase's duration, with the test's cost markers: in the process that reports (the
+    controller under pytest-xdist, where the workers' reports arrive, or the only process)."""
+    d = _durations.setdefault(report.nodeid, [0.0, False])
+    d[0] += report.duration
+    d[1] = d[1] or any(m in report.keywords for m in ("slow", "cluster", "realdata"))
+
+
 def pytest_terminal_summary(terminalreporter):
-    items = {it.nodeid: it for it in getattr(terminalreporter, "_pointmill_items", [])}
-    slow = [(d, n) for n, d in _durations.items() if d > SLOW_S and n in items
-            and not any(items[n].get_closest_marker(m) for m in ("slow", "cluster", "realdata"))]
+    slow = [(d, n) for n, (d, marked) in _durations.items() if d > SLOW_S and not marked]
     if slow:
         terminalreporter.write_sep("-", f"unmarked tests over {SLOW_S:g} s (mark them @pytest.mark.slow)")
         for d, n in sorted(slow, reverse=True):
             terminalreporter.write_line(f"{d:6.1f} s  {n}")
-
-
-def pytest_collection_modifyitems(session, config, items):
-    reporter = config.pluginmanager.get_plugin("terminalreporter")
-    if reporter is not None:
-        reporter._pointmill_items = list(items)
