@@ -1,6 +1,7 @@
 """The check in tests/conftest.py: costly things need their marker (cluster, realdata)."""
 from __future__ import annotations
 
+import os
 import shutil
 import subprocess
 import sys
@@ -62,8 +63,9 @@ def test_marked_tests_may_and_a_swallowed_violation_still_fails(tmp_path):
             except Exception:
                 pass
     '''))
+    env = {k: v for k, v in os.environ.items() if k != "POINTMILL_SHARED_DATA"}  # its own ../shared/data
     r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider", str(root / "tests")],
-                       capture_output=True, text=True, cwd=root, timeout=120)
+                       capture_output=True, text=True, cwd=root, timeout=120, env=env)
     out = r.stdout + r.stderr
     assert "2 passed, 1 error" in out, out
     assert "test_swallowed opens" in out and "not marked @pytest.mark.realdata" in out
