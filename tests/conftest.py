@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import sys
 import threading
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -43,6 +44,17 @@ def shared_data() -> Path:
     if not SHARED_DATA.exists():
         pytest.skip(f"real sample data not available: {SHARED_DATA}")
     return SHARED_DATA
+
+
+@contextmanager
+def between_tests():
+    """For a session fixture's finalizer: pytest runs it in the teardown of whichever test comes
+    last in its process (under pytest-xdist, any test), which did not start what it stops."""
+    item, _state["item"] = _state["item"], None
+    try:
+        yield
+    finally:
+        _state["item"] = item
 
 
 class CostMarkerError(RuntimeError):

@@ -20,6 +20,11 @@ import uuid
 
 import pytest
 
+try:
+    from tests.conftest import between_tests
+except ModuleNotFoundError:  # tests/ on sys.path (rootdir-less runs)
+    from conftest import between_tests
+
 
 def _bindir() -> str | None:
     for d in sorted(glob.glob("/usr/lib/postgresql/*/bin"), reverse=True):
@@ -93,7 +98,8 @@ def postgres():
     try:
         yield server.url
     finally:
-        server.stop()
+        with between_tests():
+            server.stop()
 
 
 def fresh_database(server_url: str) -> str:
