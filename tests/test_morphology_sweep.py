@@ -2,7 +2,7 @@
 
 Cube arrays (b = w = h = 10 m, spacing 20 m, λp = 0.25) shifted by 0, 2.5, 5 and 7.3 m and
 rotated by 0, 5, 10, 22.5, 30 and 45°, surveyed at 4.94 pts/m² (a jittered 0.45 m grid
-that does not line up with the 0.5 m cells) and 11 pts/m², written as LAZ, scanned and run
+that does not line up with the 0.5 m cells) and 11 pts/m², written as LAS, scanned and run
 as a job (0.5 m cells, 100 m morphology cells, winds every 22.5°): every cell within 2 %.
 Each scene runs once for all 16 winds. The default lane runs the hardest arrays (walls
 0.05 m from a row of pixel centres, along the wind); the full sweep is marked slow.
@@ -31,7 +31,7 @@ def check_array(tmp_path, density, offset, rotation, seed=1):
     scene, polys = cube_array(offset, rotation)
     lp, lf, wai = exact_morphology(polys, 10.0, WINDS)
     assert lp.shape == (2, 2) and np.allclose(lp.mean(), 0.25, atol=0.01)
-    got = run_array(scene, tmp_path, density, WINDS, seed=seed)
+    got = run_array(scene, tmp_path, density, WINDS, seed=seed, laz=False)  # LAS: the same points, read faster
     e_lp = np.abs(got["lambda_p"] / lp - 1.0)
     e_lf = np.abs(got["lambda_f"] / lf - 1.0)
     e_w = np.abs(got["wall_area_index"] / wai - 1.0)

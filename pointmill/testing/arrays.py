@@ -96,9 +96,11 @@ def exact_morphology(polys, heights, theta_deg, mcell: float = 100.0, area=AREA)
 
 
 def run_array(scene, out_dir, density: float, directions, *, seed: int = 0, use_classes: bool = True,
-              noise: bool = True, cell: float = 0.5, mcell: float = 100.0, tile: float = 200.0) -> dict:
-    """Sample ``scene`` at ``density`` pts/m², write it as LAZ (truth classes), run the whole
-    pipeline (catalogue scan, job, mosaic) over :data:`AREA` and return the morphology layers."""
+              noise: bool = True, cell: float = 0.5, mcell: float = 100.0, tile: float = 200.0,
+              laz: bool = True) -> dict:
+    """Sample ``scene`` at ``density`` pts/m², write it as LAZ (truth classes; LAS with
+    ``laz=False``: the same points, decoded faster), run the whole pipeline (catalogue scan,
+    job, mosaic) over :data:`AREA` and return the morphology layers."""
     import zarr
 
     from pointmill.catalog.db import Catalog
@@ -108,7 +110,7 @@ def run_array(scene, out_dir, density: float, directions, *, seed: int = 0, use_
 
     out_dir = Path(out_dir)
     pts = sample_points(scene, density=density, seed=seed, outlier_fraction=0.0)
-    write_tiles(scene, pts, out_dir / "tiles", tile=100.0, classes="truth")
+    write_tiles(scene, pts, out_dir / "tiles", tile=100.0, classes="truth", laz=laz)
     with Catalog(out_dir / "c.sqlite") as cat:
         scan(cat, [out_dir / "tiles"])
     spec = JobSpec.parse({"catalog": str(out_dir / "c.sqlite"), "output": str(out_dir / "m.zarr"),
