@@ -15,7 +15,6 @@ from __future__ import annotations
 import os
 import sys
 import threading
-from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
@@ -44,17 +43,6 @@ def shared_data() -> Path:
     if not SHARED_DATA.exists():
         pytest.skip(f"real sample data not available: {SHARED_DATA}")
     return SHARED_DATA
-
-
-@contextmanager
-def between_tests():
-    """For a session fixture's finalizer: pytest runs it in the teardown of whichever test comes
-    last in its process (under pytest-xdist, any test), which did not start what it stops."""
-    item, _state["item"] = _state["item"], None
-    try:
-        yield
-    finally:
-        _state["item"] = item
 
 
 class CostMarkerError(RuntimeError):
@@ -112,6 +100,7 @@ def pytest_configure(config):
     import multiprocessing.process
 
     sys.addaudithook(_audit)
+    config.pluginmanager.register(_FixtureTeardowns(), "pointmill-fixture-teardowns")
     _guard(multiprocessing.process.BaseProcess, "start", "starts a multiprocessing process")
     try:
         import distributed.client
@@ -131,16 +120,20 @@ def pytest_runtest_protocol(item, nextitem):
         _state["item"] = None
 
 
-@pytest.hookimpl(hookwrapper=True)
-def pytest_fixture_setup(fixturedef, request):
+class _FixtureTeardowns:
     """A module or session fixture's teardown (a server stopped) runs inside whichever test happens
-    to be the last to use it: it is the fixture's cost, not that test's, so the check pauses for it."""
-    yield
-    if fixturedef.scope != "function":
-        def pause():
-            _state["item"] = None
+    to be the last to use it (under pytest-xdist, whichever ends a process's session): it is the
+    fixture's cost, not that test's, so the check pauses for it. A plugin, not a conftest hook:
+    pytest asks only root-level plugins about session fixtures."""
 
-        fixturedef.addfinalizer(pause)  # finalizers run last-in first-out: this one just before its teardown
+    @pytest.hookimpl(hookwrapper=True)
+    def pytest_fixture_setup(self, fixturedef, request):
+        yield
+        if fixturedef.scope != "function":
+            def pause():
+                _state["item"] = None
+
+            fixturedef.addfinalizer(pause)  # finalizers run last-in first-out: this one just before its teardown
 
 
 @pytest.hookimpl(hookwrapper=True)

@@ -20,11 +20,6 @@ import uuid
 
 import pytest
 
-try:
-    from tests.conftest import between_tests
-except ModuleNotFoundError:  # tests/ on sys.path (rootdir-less runs)
-    from conftest import between_tests
-
 
 def _bindir() -> str | None:
     for d in sorted(glob.glob("/usr/lib/postgresql/*/bin"), reverse=True):
@@ -98,8 +93,7 @@ def postgres():
     try:
         yield server.url
     finally:
-        with between_tests():
-            server.stop()
+        server.stop()  # not charged to the test it ends in: conftest's pytest_fixture_setup
 
 
 def fresh_database(server_url: str) -> str:
