@@ -199,6 +199,11 @@ def _cluster(scheduler, n_workers, opts=None):
             # a lost scheduler makes tornado log the client's broken callbacks as tracebacks before the
             # job's own one-line error says what happened (-v shows them)
             logging.getLogger("tornado.application").setLevel(logging.CRITICAL)
+        if scheduler is None:
+            try:  # a worker forked from a forkserver started earlier gets back that server's own handler
+                client.run(_ignore_sigint)
+            except Exception:  # noqa: BLE001
+                pass
         if scheduler is None and logging.getLogger().getEffectiveLevel() > logging.INFO:
             try:  # our own workers: a chunk cancelled by Ctrl-C is not worth a warning (-v shows it)
                 client.run(_quiet_worker_logs)
@@ -216,6 +221,12 @@ def _cluster(scheduler, n_workers, opts=None):
 
 
 _quiet_close = threading.Event()
+
+
+def _ignore_sigint() -> None:
+    """On a local worker (in its main thread, where Dask runs ``client.run``): Ctrl-C is the driver's."""
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _quiet_worker_logs() -> None:

@@ -179,6 +179,22 @@ def test_2_the_ign_folder_with_its_reunion_tile_is_refused_before_any_work(tmp_p
 
 
 # -- 3. resume from the command line; Ctrl-C ----------------------------------------------------------
+SLOW_CHUNKS = """
+import time
+import pointmill.workers.pipeline as pipeline
+
+_real = pipeline.__dict__.setdefault("_run_chunk_unslowed", pipeline.run_chunk)  # Dask may import it twice
+
+
+def run_chunk(*args, **kwargs):
+    time.sleep(1.0)
+    return _real(*args, **kwargs)
+
+
+pipeline.run_chunk = run_chunk  # the chunk function is pickled by reference: the worker resolves it here
+"""
+
+
 def _interrupt_after_first_chunk(cmd, env, cwd):
     """Run ``cmd`` in its own process group and send SIGINT to the group (as a terminal's Ctrl-C does)
     once its progress shows a chunk done; (returncode, stdout, stderr)."""
@@ -209,7 +225,13 @@ def test_3_ctrl_c_stops_in_one_line_and_the_same_command_resumes(city, tmp_path)
     cmd = [sys.executable, "-m", "pointmill.service.cli", "run", "--input", str(root / "tiles"), "--out", str(out),
            "--tile", "50", "--workers", "1"]
     env = {k: v for k, v in os.environ.items() if not k.startswith("PYTEST")}
-    rc, _, err = _interrupt_after_first_chunk(cmd, env, tmp_path)
+    # progress prints every 5 s outside a terminal, and on a quiet machine the whole job can end
+    # sooner: its worker holds each chunk 1 s first (a Dask worker preload, set through Dask's
+    # config; a hook of Dask's, not of pointmill), so the Ctrl-C always lands mid-job
+    preload = tmp_path / "slow_chunks.py"
+    preload.write_text(SLOW_CHUNKS)
+    slow = {**env, "POINTMILL_INPROCESS_POINTS": "0", "DASK_DISTRIBUTED__WORKER__PRELOAD": json.dumps([str(preload)])}
+    rc, _, err = _interrupt_after_first_chunk(cmd, slow, tmp_path)
     assert rc == 130, err
     line = err.strip().splitlines()[-1]
     n = int(re.search(r"^job: (\d+) chunks of 50 m tiles", err, re.M).group(1))
