@@ -142,12 +142,10 @@ def test_file_classes_trusted_or_ignored(city):
     assert np.all(new[low_veg] == 1)
 
 
-def test_classification_is_seam_free(city):
-    _, pts, hag = city
-    p = MorphologyParams(use_classes=False)
-    args = (np.ones(len(hag)), pts["return_number"], pts["number_of_returns"])
-    whole = classify_objects(chunk_of(pts["x"], pts["y"], pts["z"], *args, (500040.0, 5700000.0), 120.0), hag, p)
-    buf = p.classify_radius()  # what the classes can depend on: no more
+def _assert_four_chunks_equal_whole(pts, hag, args, p, whole, th=None):
+    """Four 60 m chunks, each buffered by what the classes can depend on (no more), classify
+    every point of their tiles as the whole scene does."""
+    buf = p.classify_radius()
     tile = 60.0
     done = np.zeros(len(hag), bool)
     for ox in (500040.0, 500100.0):
@@ -155,11 +153,19 @@ def test_classification_is_seam_free(city):
             sel = ((pts["x"] >= ox - buf) & (pts["x"] < ox + tile + buf) & (pts["y"] >= oy - buf)
                    & (pts["y"] < oy + tile + buf))
             ch = chunk_of(pts["x"][sel], pts["y"][sel], pts["z"][sel], *(a[sel] for a in args), (ox, oy), tile, buf)
-            got = classify_objects(ch, hag[sel], p)
+            got = classify_objects(ch, hag[sel], p, th) if th is not None else classify_objects(ch, hag[sel], p)
             mine = ch.in_tile()
             np.testing.assert_array_equal(got[mine], whole[np.nonzero(sel)[0][mine]])
             done[np.nonzero(sel)[0][mine]] = True
     assert done.all()
+
+
+def test_classification_is_seam_free(city):
+    _, pts, hag = city
+    p = MorphologyParams(use_classes=False)
+    args = (np.ones(len(hag)), pts["return_number"], pts["number_of_returns"])
+    whole = classify_objects(chunk_of(pts["x"], pts["y"], pts["z"], *args, (500040.0, 5700000.0), 120.0), hag, p)
+    _assert_four_chunks_equal_whole(pts, hag, args, p, whole)
     assert (whole == 6).sum() > 10000
 
 
@@ -182,19 +188,7 @@ def test_sparse_survey_classification_is_seam_free():
     # find the roofs again, and more of them than within 2.5 m (0.869, 0.660, 0.848)
     recall = [(c[truth] == 6).mean() for c in (whole, plain, small)]
     assert recall[0] > recall[1] + 0.15 and recall[0] > recall[2] + 0.01, recall
-    buf = p.classify_radius()
-    tile = 60.0
-    done = np.zeros(len(hag), bool)
-    for ox in (500040.0, 500100.0):
-        for oy in (5700000.0, 5700060.0):
-            sel = ((pts["x"] >= ox - buf) & (pts["x"] < ox + tile + buf) & (pts["y"] >= oy - buf)
-                   & (pts["y"] < oy + tile + buf))
-            ch = chunk_of(pts["x"][sel], pts["y"][sel], pts["z"][sel], *(a[sel] for a in args), (ox, oy), tile, buf)
-            got = classify_objects(ch, hag[sel], p, th)
-            mine = ch.in_tile()
-            np.testing.assert_array_equal(got[mine], whole[np.nonzero(sel)[0][mine]])
-            done[np.nonzero(sel)[0][mine]] = True
-    assert done.all()
+    _assert_four_chunks_equal_whole(pts, hag, args, p, whole, th)
     assert (whole == 6).sum() > 300
 
 

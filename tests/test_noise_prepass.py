@@ -10,15 +10,14 @@ import numpy as np
 import pytest
 import zarr
 
-from pointmill.catalog.db import Catalog
-from pointmill.catalog.scan import scan
 from pointmill.service.job import prepare_job
 from pointmill.service.spec import JobSpec
-from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
 from pointmill.workers import noise_prepass, pipeline, scratch
 from pointmill.workers.chunk import CLASS_NOISE
 from pointmill.workers.noise import classify_noise
 from pointmill.workers.reader import read_chunk
+
+from .towns import reprojected_town
 
 DATA = (499800.0, 5699700.0, 500100.0, 5700000.0)  # 300 m of data
 # the job's tiles leave out the data's west column of 100 m: its points are only ever in buffers,
@@ -29,16 +28,7 @@ LAYERS = ("dsm", "dtm", "chm", "dtm_filled")
 
 @pytest.fixture(scope="module")
 def town(tmp_path_factory):
-    root = tmp_path_factory.mktemp("noisepre")
-    scene = make_scene(seed=11, bounds=DATA, kind="urban")
-    pts = sample_points(scene, density=3.0, seed=11, outlier_fraction=0.01)
-    # files of 150 m, each feeding several chunks; the east half reprojected (EPSG:25833)
-    write_tiles(scene, pts, root / "tiles", tile=150.0,
-                crs_of=lambda ti, tj: "EPSG:25833" if ti * 150.0 >= 499950.0 else None)
-    db = root / "catalog.sqlite"
-    with Catalog(db) as cat:
-        scan(cat, [root / "tiles"])
-    return root, db
+    return reprojected_town(tmp_path_factory.mktemp("noisepre"), DATA, outlier_fraction=0.01)
 
 
 def _spec(root, db, name, **kw):

@@ -10,31 +10,21 @@ import numpy as np
 import pytest
 import zarr
 
-from pointmill.catalog.db import Catalog
 from pointmill.catalog.plan import split_for, tile_windows
-from pointmill.catalog.scan import scan
 from pointmill.service.job import prepare_job, split_quantum
 from pointmill.service.spec import JobSpec
-from pointmill.testing.synthetic import make_scene, sample_points, write_tiles
 from pointmill.workers import pipeline, scratch
 from pointmill.workers.reader import read_chunk
 from pointmill.workers.source import FIELDS
+
+from .towns import reprojected_town
 
 BOUNDS = (499800.0, 5699700.0, 500100.0, 5700000.0)  # 300 m: 3 × 3 tiles of 100 m
 
 
 @pytest.fixture(scope="module")
 def city(tmp_path_factory):
-    root = tmp_path_factory.mktemp("scratch")
-    scene = make_scene(seed=11, bounds=BOUNDS, kind="urban")
-    pts = sample_points(scene, density=3.0, seed=11)
-    # files of 150 m: each feeds several 100 m chunks; the east half in EPSG:25833 (reprojected)
-    write_tiles(scene, pts, root / "tiles", tile=150.0,
-                crs_of=lambda ti, tj: "EPSG:25833" if ti * 150.0 >= 499950.0 else None)
-    db = root / "catalog.sqlite"
-    with Catalog(db) as cat:
-        scan(cat, [root / "tiles"])
-    return root, db
+    return reprojected_town(tmp_path_factory.mktemp("scratch"), BOUNDS)
 
 
 def _spec(root, db, name, **kw):
