@@ -42,7 +42,8 @@ def compare(a, b) -> dict:
         na, nb = np.isnan(va), np.isnan(vb)
         d = np.abs(va - vb)[~na & ~nb]
         out[name] = (int((d > 1e-3).sum()), float(d.max()) if d.size else 0.0, int((na != nb).sum()))
-    out["dtm_filled"] = int((A["dtm_filled"].values != B["dtm_filled"].values).sum())
+    fa, fb = A["dtm_filled"].values, B["dtm_filled"].values  # xarray reads the 255 of no data as NaN
+    out["dtm_filled"] = int((~((fa == fb) | (np.isnan(fa) & np.isnan(fb)))).sum())
     out["cells"] = int(A["dsm"].size)
     return out
 
