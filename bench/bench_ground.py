@@ -18,6 +18,7 @@ points, interpolated at the vendor's ground points: median and 95th percentile o
     python bench/bench_ground.py --speed-only          # 1 M synthetic points per filter
     python bench/bench_ground.py --loo                 # leave-one-out choice among methods/presets
     python bench/bench_ground.py --ablate isprs/samp52-utm.laz   # smrf urban, one preset value at a time
+    python bench/bench_ground.py --auto --cache /tmp/auto   # leave-one-out fit of method "auto"
 
 ``--loo``: every vendor-classified file with class 2 (LOO_FILES: the ISPRS samples, IGN
 LiDAR HD, lasR/lidR/pyfor forests, PDAL/laspy samples; 30 files) is filtered, after the
@@ -25,6 +26,13 @@ noise stage, with every method's defaults and presets; for each file left out, t
 with the least mean relative total error (error / the best set's error on that file)
 over the other files is chosen and scored on it. Prints that table, with smrf's
 defaults and ``urban`` preset on each file for comparison.
+
+``--auto``: the same files, each filtered (after the noise stage) with 34 smrf parameter
+sets (the defaults, the presets, slope × window × threshold × scalar); a rule of method
+``auto`` is a flat set, a steep set, a terrain slope and a radius (or one set alone). For
+each file left out, the rule with the least mean relative total error over the other files
+is scored on it. The per-file passes are cached (``--cache``); then method ``auto`` with its
+shipped defaults (the rule fitted with every file) is run on each file as a check.
 """
 from __future__ import annotations
 
@@ -254,6 +262,185 @@ def loo(out=sys.stdout, methods=("smrf", "pmf", "csf", "ptin"), sets=None):
     return rows
 
 
+def _auto_pool():
+    """The SMRF parameter sets the auto rule chooses among: smrf's defaults and presets, and a
+    grid of slope × window × threshold × scalar (name -> values)."""
+    from pointmill.workers.ground.smrf import PRESETS, SmrfParams
+
+    d = SmrfParams()
+    pool = {"default": dict(slope=d.slope, window=d.window, threshold=d.threshold, scalar=d.scalar)}
+    pool.update({k: dict(v) for k, v in PRESETS.items()})
+    for sl in (0.1, 0.15, 0.2, 0.3):
+        for w in (18.0, 30.0):
+            for th in (0.3, 0.5):
+                for sc in (1.25, 2.0):
+                    v = dict(slope=sl, window=w, threshold=th, scalar=sc)
+                    if v not in pool.values():
+                        pool[f"s{sl:g} w{w:g} t{th:g} k{sc:g}"] = v
+    return pool
+
+
+AUTO_SLOPES = [0.1, 0.15, 0.2, 0.25, 0.3]
+AUTO_RADII = [10.0, 20.0, 30.0]
+
+
+def _auto_file(f, pool, cache):
+    """Per point of one file: the truth, the noise stage's keep mask, each pool set's ground
+    verdict; per cell: each set's DEM validity and slope (what the auto rule reads); the
+    points' cells. Cached as ``cache/<file>.npz`` (a dict of arrays, loaded lazily)."""
+    from pointmill.workers.ground.auto import smrf_pass
+    from pointmill.workers.ground.smrf import SmrfParams, candidates
+    from pointmill.workers.noise import NoiseParams, classify_noise
+
+    path = Path(cache) / (f.replace("/", "__") + ".npz") if cache else None
+    if path is not None and path.exists():
+        z = np.load(path)
+        if all(f"mask_{j}" in z.files for j in range(len(pool))):
+            return z
+    d = _load(DATA / f)
+    k = ~classify_noise(d["x"], d["y"], d["z"], NoiseParams())
+    x, y, zz = d["x"][k], d["y"][k], d["z"][k]
+    out = {"truth": d["cls"] == 2, "keep": k}
+    cand = candidates(len(x), d["rn"][k], d["nr"][k])
+    for j, v in enumerate(pool.values()):
+        grid, mask, dem, slope = smrf_pass(x, y, zz, SmrfParams(**v), cand, (0.0, 0.0))
+        out[f"mask_{j}"], out[f"valid_{j}"], out[f"slope_{j}"] = mask, np.isfinite(dem), slope
+    out["row"], out["col"] = grid.row, grid.col
+    if path is not None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, **out)
+    return out
+
+
+def _steep(c, b, t, r):
+    from pointmill.workers.ground.auto import steep_cells
+
+    valid = c[f"valid_{b}"]
+    return steep_cells(np.where(valid, 0.0, np.nan), c[f"slope_{b}"], t, int(round(r)), c["row"], c["col"])
+
+
+def _auto_counts(c, nset):
+    """Errors of every rule on one file: (points, err[a, b, t, r]) where a rule takes set b's
+    verdict in the cells steep by (b's DEM, AUTO_SLOPES[t], AUTO_RADII[r]) and set a's elsewhere
+    (a == b: set a alone)."""
+    truth, keep = c["truth"], c["keep"]
+    tk = truth[keep].astype(np.float32)
+    base = float(np.count_nonzero(truth & ~keep))  # ground the noise stage took: wrong for every set
+    e = np.stack([np.abs(c[f"mask_{j}"].astype(np.float32) - tk) for j in range(nset)])  # (sets, points)
+    tot = base + e.sum(axis=1)
+    err = np.zeros((nset, nset, len(AUTO_SLOPES), len(AUTO_RADII)))
+    for b in range(nset):
+        for ti, t in enumerate(AUTO_SLOPES):
+            for ri, r in enumerate(AUTO_RADII):
+                dd = e @ _steep(c, b, t, r).astype(np.float32)  # errors of each set in the steep cells
+                err[:, b, ti, ri] = tot - dd + dd[b]
+    return len(truth), err
+
+
+def _auto_score(c, a, b, ti, ri):
+    from pointmill.workers.ground.evaluate import score
+
+    g = c[f"mask_{a}"]
+    if a != b:
+        g = np.where(_steep(c, b, AUTO_SLOPES[ti], AUTO_RADII[ri]), c[f"mask_{b}"], g)
+    gm = np.zeros(len(c["truth"]), bool)
+    gm[c["keep"]] = g
+    sc = score(gm, c["truth"])
+    return 100 * sc.type1, 100 * sc.type2, 100 * sc.total, sc.kappa
+
+
+def auto_loo(cache=None, out=sys.stdout, check=True):
+    """Leave-one-out fit of ``method = "auto"`` over LOO_FILES. A rule is a flat set, a steep set
+    (both from :func:`_auto_pool`), a terrain slope and a radius, or one set alone. For each file
+    left out, the rule with the least mean relative total error (error / the best pool set's
+    error on that file) over the other files is scored on the file left out."""
+    files = [f for f in LOO_FILES if (DATA / f).exists()]
+    if not files:
+        print(f"no sample data under {DATA}", file=out)
+        return []
+    pool = _auto_pool()
+    names = list(pool)
+    nset = len(names)
+    rel, pct, cached = [], [], []
+    for f in files:
+        t = time.perf_counter()
+        c = _auto_file(f, pool, cache)
+        n, err = _auto_counts(c, nset)
+        best = max(min(err[j, j, 0, 0] for j in range(nset)), 1.0)
+        rel.append(err / best)
+        pct.append(100 * err / n)
+        cached.append(c)
+        print(f"  {f}: {time.perf_counter() - t:.1f} s", file=sys.stderr, flush=True)
+    rel, pct = np.stack(rel), np.stack(pct)  # (files, a, b, t, r)
+
+    def rule_name(ix):
+        a, b, ti, ri = ix
+        if a == b:
+            return f"[{names[a]}]"
+        return f"[{names[a]}] / [{names[b]}] where s>{AUTO_SLOPES[ti]:g} r{AUTO_RADII[ri]:g}"
+
+    def fit(sel):
+        m = rel[sel].mean(axis=0)
+        return np.unravel_index(int(np.argmin(m)), m.shape)
+
+    full = fit(np.ones(len(files), bool))
+    urban, default = names.index("urban"), names.index("default")
+    print(f"\n== leave-one-out fit of method 'auto' ({rel[0].size} rules over {nset} smrf parameter sets) over "
+          f"{len(files)} files (total error %, kappa)", file=out)
+    print(f"  {'held-out file':52s} {'T1 %':>6} {'T2 %':>6} {'tot %':>6} {'kappa':>6} {'auto*':>6} {'urban':>6} "
+          f"{'dflt':>6} {'CSF':>5}  rule fitted without the file", file=out)
+    rows = []
+    for fi, f in enumerate(files):
+        ix = fit(np.arange(len(files)) != fi)
+        t1, t2, tot, ka = _auto_score(cached[fi], *ix)
+        pub = PUBLISHED.get(Path(f).name.split("-")[0])
+        rows.append(dict(file=f, rule=rule_name(ix), type1=t1, type2=t2, total=tot, kappa=ka,
+                         auto_all=float(pct[fi][full]), urban=float(pct[fi, urban, urban, 0, 0]),
+                         default=float(pct[fi, default, default, 0, 0]), csf_paper=pub[0] if pub else None))
+        r = rows[-1]
+        print(f"  {f:52s} {t1:6.2f} {t2:6.2f} {tot:6.2f} {ka:6.3f} {r['auto_all']:6.2f} {r['urban']:6.2f} "
+              f"{r['default']:6.2f} {pub[0] if pub else float('nan'):5.2f}  {r['rule']}", file=out)
+    for g, members in (("isprs", GROUPS["isprs"]), ("all", files)):
+        rr = [r for r in rows if r["file"] in members]
+        csf = [r["csf_paper"] for r in rr if r["csf_paper"] is not None]
+        print(f"  {'mean ' + g:52s} {'':6s} {'':6s} {np.mean([r['total'] for r in rr]):6.2f} "
+              f"{np.mean([r['kappa'] for r in rr]):6.3f} {np.mean([r['auto_all'] for r in rr]):6.2f} "
+              f"{np.mean([r['urban'] for r in rr]):6.2f} {np.mean([r['default'] for r in rr]):6.2f} "
+              f"{np.mean(csf) if len(csf) == len(rr) else float('nan'):5.2f}", file=out)
+    m = rel.mean(axis=0).reshape(-1)
+    order = np.argsort(m)[:6]
+    print("  auto*: the rule fitted with every file (method 'auto''s defaults): "
+          + "; ".join(f"{rule_name(np.unravel_index(int(j), rel[0].shape))} {m[j]:.3f}" for j in order), file=out)
+    print("  sets: " + "; ".join(f"[{k}] = " + ", ".join(f"{a}={b:g}" for a, b in v.items())
+                                 for k, v in pool.items() if k in {names[full[0]], names[full[1]]}), file=out)
+    if check:
+        _auto_check(files, rows, out)
+    return rows
+
+
+def _auto_check(files, rows, out):
+    """``method = "auto"`` itself (classify_ground, its defaults) on every file: its total error
+    must be the auto* column (the shipped defaults are the rule fitted with every file), and its
+    speed (filter only, one core)."""
+    from pointmill.workers.ground import classify_ground, resolve
+    from pointmill.workers.ground.evaluate import score
+    from pointmill.workers.noise import NoiseParams, classify_noise
+
+    params = resolve("auto")
+    print(f"\n== method 'auto' (defaults: {params}) run on each file", file=out)
+    for f, r in zip(files, rows):
+        d = _load(DATA / f)
+        k = ~classify_noise(d["x"], d["y"], d["z"], NoiseParams())
+        t = time.perf_counter()
+        gm = np.zeros(len(k), bool)
+        gm[k] = classify_ground(d["x"][k], d["y"][k], d["z"][k], "auto", params, return_number=d["rn"][k],
+                                number_of_returns=d["nr"][k])
+        dt = time.perf_counter() - t
+        tot = 100 * score(gm, d["cls"] == 2).total
+        same = "same as auto*" if abs(tot - r["auto_all"]) < 1e-9 else f"DIFFERS from auto* {r['auto_all']:.2f}"
+        print(f"  {f:52s} total {tot:6.2f} %  ({same})  {k.sum() / dt / 1e6:6.2f} M points/s", file=out, flush=True)
+
+
 def ablate(path, preset="urban", out=sys.stdout):
     """smrf with ``preset``, then with each of its values put back to PDAL's default, on one
     hand-labelled file: which of the preset's values makes its errors, and where its Type I
@@ -307,11 +494,19 @@ def main(argv=None):
     ap.add_argument("--json", metavar="FILE", help="also write every row as JSON")
     ap.add_argument("--speed-only", action="store_true", help="only the 1 M point synthetic speed test")
     ap.add_argument("--loo", action="store_true", help="leave-one-out choice among the methods' defaults and presets")
+    ap.add_argument("--auto", action="store_true", help="leave-one-out fit of method 'auto' (its terrain rule)")
+    ap.add_argument("--cache", metavar="DIR", help="with --auto: per-file results cached here (npz)")
+    ap.add_argument("--no-check", action="store_true", help="with --auto: skip running method 'auto' on each file")
     ap.add_argument("--ablate", metavar="FILE", help="smrf urban on one hand-labelled file (under the data folder), "
                                                      "each of the preset's values put back to the default in turn")
     a = ap.parse_args(argv)
     if a.ablate:
         ablate(a.ablate)
+        return 0
+    if a.auto:
+        rows = auto_loo(a.cache, check=not a.no_check)
+        if a.json:
+            Path(a.json).write_text(json.dumps(rows, indent=1))
         return 0
     if a.loo:
         rows = loo(methods=a.methods, sets=None if a.sets == DEFAULT_SETS else a.sets)

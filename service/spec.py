@@ -635,7 +635,7 @@ def _explain(field: str, msg: str, data: dict) -> tuple[str, str]:
         return field, f"unknown option {parts[-1]!r}{hint}{known}"
     if field == "ground.method" and msg.startswith("unknown ground method"):
         g = data.get("ground") if isinstance(data.get("ground"), dict) else {}
-        return field, msg + did_you_mean(g.get("method", ""), ["smrf", "pmf", "csf", "ptin", "existing"])
+        return field, msg + did_you_mean(g.get("method", ""), ["smrf", "pmf", "csf", "ptin", "existing", "auto"])
     return field, msg
 
 

@@ -105,5 +105,5 @@ def _load_builtin():
     _loaded = True
     import importlib
 
-    for mod in ("smrf", "pmf", "csf", "ptin", "existing"):
+    for mod in ("smrf", "pmf", "csf", "ptin", "existing", "auto"):
         importlib.import_module(f"pointmill.workers.ground.{mod}")

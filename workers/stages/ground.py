@@ -23,12 +23,12 @@ class GroundStage(Stage):
     ``preset``, then the options given inline (``slope = 0.2`` beside ``method``)."""
 
     type: ClassVar[str] = "ground"
-    description: ClassVar[str] = ("ground classification: smrf (the default), pmf, csf, ptin or the files' own "
-                                  "class 2 (existing), each with validated parameters and presets")
+    description: ClassVar[str] = ("ground classification: smrf (the default), pmf, csf, ptin, auto (smrf following the "
+                                  "terrain) or the files' own class 2 (existing), each with validated parameters and presets")
     reads: ClassVar[tuple[str, ...]] = ("noise",)
     split_mode: ClassVar[str] = "points"
 
-    method: str = Field("smrf", description="the ground filter: smrf | pmf | csf | ptin | existing")
+    method: str = Field("smrf", description="the ground filter: smrf | pmf | csf | ptin | auto | existing")
     preset: str | None = Field(None, description="parameters for a landscape: urban | rural | forest | steep")
     params: SerializeAsAny[Any] = Field(None, description="the method's parameters (given inline)")
 
