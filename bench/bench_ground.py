@@ -294,7 +294,7 @@ def _auto_file(f, pool, cache):
 
     path = Path(cache) / (f.replace("/", "__") + ".npz") if cache else None
     if path is not None and path.exists():
-        z = np.load(path)
+        z = _Lazy(path)
         if all(f"mask_{j}" in z.files for j in range(len(pool))):
             return z
     d = _load(DATA / f)
@@ -310,6 +310,23 @@ def _auto_file(f, pool, cache):
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(path, **out)
     return out
+
+
+class _Lazy:
+    """An npz file whose arrays are decompressed once, on first use (``forget()`` frees them)."""
+
+    def __init__(self, path):
+        self._z = np.load(path)
+        self.files = self._z.files
+        self._memo = {}
+
+    def __getitem__(self, key):
+        if key not in self._memo:
+            self._memo[key] = self._z[key]
+        return self._memo[key]
+
+    def forget(self):
+        self._memo.clear()
 
 
 def _steep(c, b, t, r):
@@ -366,6 +383,8 @@ def auto_loo(cache=None, out=sys.stdout, check=True):
         t = time.perf_counter()
         c = _auto_file(f, pool, cache)
         n, err = _auto_counts(c, nset)
+        if isinstance(c, _Lazy):
+            c.forget()
         best = max(min(err[j, j, 0, 0] for j in range(nset)), 1.0)
         rel.append(err / best)
         pct.append(100 * err / n)

@@ -13,7 +13,7 @@ from pathlib import Path
 
 
 def _method_args(p):
-    p.add_argument("--method", default="smrf", help="ground filter: smrf (default), pmf, csf, ptin, existing")
+    p.add_argument("--method", default="smrf", help="ground filter: smrf (default), pmf, csf, ptin, auto, existing")
     p.add_argument("--preset", default=None, help="landscape preset of the method: urban, rural, forest, steep")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="NAME=VALUE",
                    help="override one parameter of the method (repeatable), e.g. --set slope=0.2")

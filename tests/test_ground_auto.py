@@ -162,7 +162,19 @@ def test_options_and_neighbourhood():
 
 
 def test_stage_and_job_spec_accept_auto(tmp_path):
+    from pointmill.service.spec import JobSpec, SpecError
     from pointmill.workers.stages.ground import GroundStage
+
+    base = {"catalog": str(tmp_path / "c.sqlite"), "output": str(tmp_path / "m.zarr"), "crs": "EPSG:2154"}
+    spec = JobSpec.parse({**base, "ground": {"method": "auto", "terrain_radius": 15}})
+    (g,) = [st for st in spec.stages if st.type == "ground"]
+    assert g.method == "auto" and g.params.terrain_radius == 15.0
+    with pytest.raises(SpecError) as e:
+        JobSpec.parse({**base, "ground": {"method": "auto", "terrain_slop": 0.1}})
+    assert "ground.terrain_slop" in str(e.value) and "did you mean 'terrain_slope'" in str(e.value)
+    with pytest.raises(SpecError) as e:
+        JobSpec.parse({**base, "ground": {"method": "autp"}})
+    assert "did you mean 'auto'" in str(e.value)
 
     st = GroundStage.model_validate({"method": "auto", "terrain_radius": 15.0})
     assert st.params.terrain_radius == 15.0

@@ -138,7 +138,7 @@ def test_ign_defaults_every_layout(ign, tmp_path):
     check_layouts(ign, tmp_path, (25.0, 50.0, 100.0, ign[5]))
 
 
-@pytest.mark.parametrize("method", ["pmf", "csf", "ptin", "existing"])
+@pytest.mark.parametrize("method", ["pmf", "csf", "ptin", "auto", "existing"])
 def test_ign_each_ground_method_with_noise(ign, tmp_path, method):
     """Each method's defaults, the noise stage on, against the shifted layout."""
     check_layouts(ign, tmp_path, (ign[5],), ground={"method": method})

@@ -1,13 +1,13 @@
 """``auto``: SMRF whose parameters follow the terrain, cell by cell.
 
-Two SMRF passes, with the ``flat`` and the ``steep`` parameter sets (smrf presets). A
-cell is *steep* when, within ``terrain_radius`` of it, at least half of the cells of the
-steep pass's provisional DEM slope more than ``terrain_slope``; a point takes the
-verdict of the steep pass in steep cells and of the flat pass elsewhere. The statistic
-counts cells (integer box sums, exact), so it is the same in every chunk whose buffer
-covers the stated neighbourhood: seam-free like SMRF itself. The rule (which presets,
-which slope, which radius) was chosen by leave-one-out over every vendor-classified
-sample file (``bench/bench_ground.py --auto``).
+Two SMRF passes, with the ``flat_*`` and the ``steep_*`` parameter sets. A cell is
+*steep* when, within ``terrain_radius`` of it, at least half of the cells of the steep
+pass's provisional DEM slope more than ``terrain_slope``; a point takes the verdict of
+the steep pass in steep cells and of the flat pass elsewhere. The statistic counts cells
+(integer box sums, exact), so it is the same in every chunk whose buffer covers the
+stated neighbourhood: seam-free like SMRF itself. The defaults (the two sets, the slope,
+the radius) were chosen by leave-one-out over every vendor-classified sample file
+(``bench/bench_ground.py --auto``).
 """
 from __future__ import annotations
 
