@@ -420,8 +420,8 @@ def test_6_every_problem_of_a_job_file_in_one_round(tmp_path, capsys):
     assert rc == 2
     assert err.startswith(f"pointmill: error: {job}: 6 problems, all found before any work started:\n")
     for line in ("  crs: unknown CRS 'EPSG:99999' (PROJ: crs not found); e.g. EPSG:2154",
-                 "  ground.method: unknown ground method 'smrff'; choose one of ['csf', 'existing', 'pmf', 'ptin', "
-                 "'smrf']; did you mean 'smrf'?",
+                 "  ground.method: unknown ground method 'smrff'; choose one of ['auto', 'csf', 'existing', 'pmf', "
+                 "'ptin', 'smrf']; did you mean 'smrf'?",
                  "  product: unknown option 'product'; did you mean 'products'?",
                  "  dsm.fill_hole: unknown option 'fill_hole'; did you mean 'fill_holes'?",
                  "  tile: tile (0.5 m) must be a whole multiple of cell (1 m)",
