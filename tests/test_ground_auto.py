@@ -53,6 +53,8 @@ def test_terrain_rule_in_closed_form():
     st = steep_cells(dem, slope, 0.25, r, rows, cols).reshape(nr, nc)
     assert st[:, 40:].all()
     assert not st[:, :40].any()
+    # the per-cell form (broadcast indices, as auto uses on dense data) is the same integers
+    assert np.array_equal(steep_cells(dem, slope, 0.25, r, np.arange(nr)[:, None], np.arange(nc)[None, :]), st)
     assert not steep_cells(dem, slope, 0.3, r, rows, cols).any()  # "more than" the threshold
     # without DEM west of column 38, only DEM cells count: column 36's square holds 4 DEM
     # cells a row (38..41), 2 of them steep (40, 41), so it is steep; column 35's holds 3, 1 steep

@@ -100,5 +100,11 @@ def auto(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: AutoParams | None 
         return np.zeros(n, bool)
     grid, flat, _, _ = smrf_pass(x, y, z, params.smrf_params("flat"), cand, origin)
     _, steep, dem, slope = smrf_pass(x, y, z, params.smrf_params("steep"), cand, origin)
-    where = steep_cells(dem, slope, params.terrain_slope, params.radius_cells(), grid.row, grid.col)
+    r = params.radius_cells()
+    if dem.size <= n:  # per cell, then gathered: cheaper than per point on dense data (same integers)
+        cells = steep_cells(dem, slope, params.terrain_slope, r, np.arange(dem.shape[0])[:, None],
+                            np.arange(dem.shape[1])[None, :])
+        where = grid.at_points(cells)
+    else:
+        where = steep_cells(dem, slope, params.terrain_slope, r, grid.row, grid.col)
     return np.where(where, steep, flat)
