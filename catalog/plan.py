@@ -49,6 +49,7 @@ class ChunkTask:
     files: tuple[FileRef, ...]
     split: int = 1
     quantum: float = 0.0
+    points: float = 0.0  # the points it is expected to read (the plan's estimate; scheduling only)
 
     @property
     def key(self) -> str:
@@ -367,6 +368,7 @@ class Plan:
         t = self.layout.grid.tile
         b = self.buffer
         splits = self.splits()
+        points = self.tile_points()
         for k, (s, e) in enumerate(zip(self._starts, ends)):
             tid = int(self._tile_id[s])
             ti = self.layout.ti0 + tid % self._width
@@ -384,7 +386,7 @@ class Plan:
                 files.append(ref)
             x0, y0, x1, y1 = ti * t, tj * t, (ti + 1) * t, (tj + 1) * t
             yield ChunkTask(ti, tj, (x0, y0, x1, y1), (x0 - b, y0 - b, x1 + b, y1 + b), tuple(files),
-                            int(splits[k]), self.split_quantum if splits[k] > 1 else 0.0)
+                            int(splits[k]), self.split_quantum if splits[k] > 1 else 0.0, float(points[k]))
 
 
 def catalog_extent(catalog: Catalog, crs: str, exclude=()) -> tuple[float, float, float, float]:

@@ -262,12 +262,17 @@ class _Driver:
             if not batch:
                 break
             known = self.ledger.lookup([t.key for t in batch])
+            todo = []
             for t in batch:
                 rec = known.get(t.key)
                 if rec is not None and rec.state.complete and rec.fingerprint == getattr(t, "fingerprint", None):
                     skipped += 1
                 else:
-                    self.buffer.append(t)
+                    todo.append(t)
+            # largest first within the batch (the plan's point estimate): the last chunks to start are
+            # the short ones, so the workers finish together instead of one waiting on the biggest tile
+            todo.sort(key=lambda t: -float(getattr(t, "points", 0.0) or 0.0))
+            self.buffer.extend(todo)
         keys = []
         while self.buffer and len(keys) < n:
             t = self.buffer.popleft()

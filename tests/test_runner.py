@@ -390,3 +390,20 @@ def test_output_lock_dies_with_its_process(tmp_path):
         p.wait(30)
     with output_lock(tmp_path) as held:
         assert held == tmp_path.parent / f".{tmp_path.name}.lock"
+
+
+@dataclass(frozen=True)
+class SizedTask(FakeTask):
+    points: float = 0.0  # the plan's estimate (catalog.plan.ChunkTask.points)
+
+
+@pytest.mark.cluster
+def test_chunks_start_largest_first(client, tmp_path):
+    """The driver submits the chunks of a batch in decreasing order of their expected points (ties in
+    plan order), so that the job does not end waiting on its biggest tile."""
+    sizes = [5.0, 90.0, 20.0, 90.0, 0.0, 60.0]
+    tasks = [SizedTask(f"t_{i}_0", f"fp{i}", float(i), points=p) for i, p in enumerate(sizes)]
+    rep = run(FakePrepared(tasks, tmp_path), client, max_in_flight=1)
+    assert rep.state is JobState.SUCCEEDED and rep.done == 6
+    started = sorted(tasks, key=lambda t: float((tmp_path / f"{t.key}.runs").read_text().split()[0]))
+    assert [t.key for t in started] == ["t_1_0", "t_3_0", "t_5_0", "t_2_0", "t_0_0", "t_4_0"]
