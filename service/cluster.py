@@ -65,10 +65,13 @@ def make_local_cluster(n_workers: int | None = None, **kwargs):
     return LocalCluster(**opts)
 
 
-#: a job expected to read at most this many points (or of one chunk) runs in this process, on threads:
-#: it would spend longer starting and stopping worker processes than computing. The environment
-#: variable ``POINTMILL_INPROCESS_POINTS`` overrides it (0: always worker processes).
-SMALL_JOB_POINTS = 1_000_000
+#: a job whose chunks are expected to read at most this many points together (the plan's estimate,
+#: buffers included) runs in this process, on threads: worker processes cost seconds of start-up and
+#: ~25 % more cpu (each imports and loads the kernels, results cross process boundaries), and up to
+#: here threads were measured no slower (bench/bench_real.py: the lasR tiles, 4.1 M points read, and
+#: the IGN copies, 27.4 M). The environment variable ``POINTMILL_INPROCESS_POINTS`` overrides it (0:
+#: always worker processes).
+SMALL_JOB_POINTS = 32_000_000
 
 
 def small_job_points() -> float:
@@ -93,17 +96,20 @@ def is_small(prepared) -> bool:
 
 
 def catalogue_is_small(spec) -> bool:
-    """Before planning: whether every usable file of ``spec``'s catalogue together holds at most
-    :func:`small_job_points` points (then the job will run in-process, and starting the worker
-    forkserver early would only compete with it for the cores)."""
+    """Before planning: whether the job will likely run in-process: every usable file of ``spec``'s
+    catalogue together, each point read by as many chunks as a buffered tile overlaps on average
+    (((tile + 2 buffer) / tile)²), reads at most :func:`small_job_points` points (then starting the
+    worker forkserver early would only compete with the job for the cores)."""
     limit = small_job_points()
     if limit <= 0:
         return False
     try:
         from pointmill.catalog.db import Catalog
 
+        tile = float(spec.tile)
+        reads = ((tile + 2 * float(spec.effective_buffer())) / tile) ** 2
         with Catalog(spec.catalog, readonly=True) as cat:
-            return float(cat.summary()["points"]) <= limit
+            return float(cat.summary()["points"]) * reads <= limit
     except Exception:  # noqa: BLE001 - no catalogue yet, or another store: plan first, decide then
         return False
 
@@ -137,6 +143,78 @@ def connect(cleanup: contextlib.ExitStack, scheduler: str | None = None, n_worke
         return cleanup.enter_context(Client(scheduler, timeout="30s"))
     except OSError as exc:
         raise ClusterError(f"cannot reach the Dask scheduler {scheduler or '(local)'}: {exc}") from exc
+
+
+def early_options(small: bool, n_workers: int | None = None) -> dict:
+    """:func:`local_options` as guessed before planning (``small``: :func:`catalogue_is_small`)."""
+    if small:
+        return {"processes": False, "n_workers": 1, "threads_per_worker": max(1, n_workers or os.cpu_count() or 1)}
+    return {}
+
+
+def same_local(a: dict, b: dict) -> bool:
+    """Whether two :func:`local_options` results start the same kind of local cluster."""
+    def kind(o):
+        return (o.get("processes", True), o.get("threads_per_worker"), o.get("n_workers"))
+
+    return kind(a) == kind(b)
+
+
+class EarlyCluster:
+    """A local cluster started in a background thread while this process plans the job (its start,
+    seconds of forking and connecting workers, overlaps the planning), taken by :meth:`take` when its
+    options are the ones the plan asks for, else closed.
+
+    Only where the workers do not inherit this process's signal handlers from the moment they start
+    (forked from the forkserver, or threads of this process): see ``cmd_run._cluster``."""
+
+    def __init__(self, opts: dict, n_workers: int | None = None, on_ready=None):
+        import threading
+
+        self.on_ready = on_ready  # called with the client in the background thread once it is up
+        self.opts = dict(opts)
+        self.n_workers = n_workers
+        self.stack = contextlib.ExitStack()
+        self.cluster = None
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._start, name="pointmill-cluster-start", daemon=True)
+        self.thread.start()
+
+    @classmethod
+    def start(cls, small: bool, n_workers: int | None = None, on_ready=None) -> "EarlyCluster | None":
+        """Start it (None where worker processes would be spawned: they need the driver's SIGINT block)."""
+        if not small and start_method() != "forkserver":
+            return None
+        return cls(early_options(small, n_workers), n_workers, on_ready)
+
+    def _start(self) -> None:
+        try:
+            opts = dict(self.opts)
+            self.cluster = self.stack.enter_context(make_local_cluster(opts.pop("n_workers", self.n_workers), **opts))
+            if self.on_ready is not None:
+                from distributed import Client
+
+                # a client of this thread's own (a Client is entered and left in one thread's context)
+                with Client(self.cluster, set_as_default=False) as client:
+                    self.on_ready(client)
+        except BaseException as exc:  # noqa: BLE001 - taken as "no early cluster": the caller starts one
+            self.error = exc
+            self.cluster = None
+
+    def take(self, opts: dict):
+        """(cluster, the ExitStack that closes it) when the early cluster has ``opts``' kind and started;
+        else None (it is closed)."""
+        self.thread.join()
+        if self.cluster is None or not same_local(self.opts, opts):
+            if self.error is not None:
+                log.debug("the early local cluster did not start: %s", self.error)
+            self.close()
+            return None
+        return self.cluster, self.stack
+
+    def close(self) -> None:
+        self.thread.join()
+        self.stack.close()
 
 
 MEMORY_TOPIC = "pointmill-memory-kill"

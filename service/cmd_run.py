@@ -182,10 +182,11 @@ def _sigint(handler):
 
 
 @contextlib.contextmanager
-def _cluster(scheduler, n_workers, opts=None):
+def _cluster(scheduler, n_workers, opts=None, early=None):
     """A Dask client (LocalCluster unless ``scheduler``, with ``opts``: see
-    ``service.cluster.local_options``), whose worker processes ignore Ctrl-C: the terminal sends
-    SIGINT to the whole process group, and only this process should act on it."""
+    ``service.cluster.local_options``; ``early``'s when it started one of that kind while the job
+    was planned), whose worker processes ignore Ctrl-C: the terminal sends SIGINT to the whole
+    process group, and only this process should act on it."""
     from .cluster import connect
 
     opts = dict(opts or {})
@@ -193,17 +194,22 @@ def _cluster(scheduler, n_workers, opts=None):
         _err(f"a small job: running in this process on {opts['threads_per_worker']} threads "
              f"(POINTMILL_INPROCESS_POINTS=0 starts worker processes)")
     with contextlib.ExitStack() as cleanup:
-        with _sigint(signal.SIG_IGN):  # inherited by the worker processes started now
-            client = connect(cleanup, scheduler, opts.pop("n_workers", n_workers), **opts)
+        got = early.take(opts) if early is not None and scheduler is None else None
+        if got is not None:
+            from distributed import Client
+
+            cluster, stack = got
+            cleanup.enter_context(stack)
+            client = cleanup.enter_context(Client(cluster))
+        else:
+            with _sigint(signal.SIG_IGN):  # inherited by worker processes spawned now
+                client = connect(cleanup, scheduler, opts.pop("n_workers", n_workers), **opts)
         if logging.getLogger().getEffectiveLevel() > logging.INFO:
             # a lost scheduler makes tornado log the client's broken callbacks as tracebacks before the
             # job's own one-line error says what happened (-v shows them)
             logging.getLogger("tornado.application").setLevel(logging.CRITICAL)
-        if scheduler is None:
-            try:  # a worker forked from a forkserver started earlier gets back that server's own handler
-                client.run(_ignore_sigint)
-            except Exception:  # noqa: BLE001
-                pass
+        if scheduler is None and got is None:
+            _workers_ignore_sigint(client)
         if scheduler is None and logging.getLogger().getEffectiveLevel() > logging.INFO:
             try:  # our own workers: a chunk cancelled by Ctrl-C is not worth a warning (-v shows it)
                 client.run(_quiet_worker_logs)
@@ -221,6 +227,13 @@ def _cluster(scheduler, n_workers, opts=None):
 
 
 _quiet_close = threading.Event()
+
+
+def _workers_ignore_sigint(client) -> None:
+    try:  # a worker forked from a forkserver started earlier gets back that server's own handler
+        client.run(_ignore_sigint)
+    except Exception:  # noqa: BLE001
+        pass
 
 
 def _ignore_sigint() -> None:
@@ -273,19 +286,33 @@ def _warm_if_cold(scheduler) -> None:
 
 def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=None, from_inputs=False):
     """Prepare and run ``spec``, printing what it does; Ctrl-C halts it cleanly (the report's state
-    stays ``running``: the same command resumes it)."""
+    stays ``running``: the same command resumes it). A local cluster starts while the job is planned
+    (``service.cluster.EarlyCluster``)."""
+    from .modes import output_state
+
+    resuming = spec.mode == "resume" and output_state(spec.output) == "mosaic"
+    early = None
+    if scheduler is None:
+        from .cluster import EarlyCluster, catalogue_is_small, prestart
+
+        small = catalogue_is_small(spec)
+        if not small:
+            prestart()  # the local workers' forkserver imports while the job is planned
+        early = EarlyCluster.start(small, n_workers, on_ready=_workers_ignore_sigint)  # the cluster starts meanwhile
+    try:
+        return _execute(spec, early, scheduler=scheduler, n_workers=n_workers, quiet=quiet,
+                        report_path=report_path, from_inputs=from_inputs, resuming=resuming)
+    finally:
+        if early is not None:
+            early.close()  # not taken (the plan failed, or asked for another kind): closed now
+
+
+def _execute(spec, early, *, scheduler, n_workers, quiet, report_path, from_inputs, resuming):
     from .job import prepare_job
     from .jobs import INPUT_FLAGS, run
-    from .modes import output_state
     from .progress import ProgressDisplay
     from .spec import SpecError, with_flags
 
-    resuming = spec.mode == "resume" and output_state(spec.output) == "mosaic"
-    if scheduler is None:
-        from .cluster import catalogue_is_small, prestart
-
-        if not catalogue_is_small(spec):
-            prestart()  # the local workers' forkserver imports while the job is planned
     try:
         prepared = prepare_job(spec)
     except SpecError as exc:
@@ -318,7 +345,7 @@ def execute(spec, *, scheduler=None, n_workers=None, quiet=False, report_path=No
     from .cluster import describe_local, local_options
 
     opts = local_options(prepared, n_workers) if scheduler is None else {}
-    with _cluster(scheduler, n_workers, opts) as client, _sigint(interrupted):
+    with _cluster(scheduler, n_workers, opts, early) as client, _sigint(interrupted):
         if scheduler is None:
             report_extras = {"local_cluster": describe_local(opts, n_workers)}
         else:

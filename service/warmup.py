@@ -17,6 +17,9 @@ from pathlib import Path
 log = logging.getLogger(__name__)
 
 KERNEL_PACKAGES = ("pointmill.workers", "pointmill.testing")
+#: modules without kernels of their own whose import costs: the forkserver's preload loads every cached
+#: kernel (1.5 s), which the driver of a job on worker processes never calls
+NO_KERNELS = ("pointmill.workers.preload",)
 STAMP = "pointmill-warm.json"
 _AREA = (500000.0, 5700000.0, 500080.0, 5700080.0)  # one 80 m tile
 
@@ -41,6 +44,8 @@ def kernels() -> list[tuple[str, str, object]]:
     for pkg in KERNEL_PACKAGES:
         mod = importlib.import_module(pkg)
         for info in pkgutil.walk_packages(mod.__path__, pkg + "."):
+            if info.name in NO_KERNELS:
+                continue
             m = importlib.import_module(info.name)
             for name, obj in vars(m).items():
                 if isinstance(obj, CPUDispatcher) and obj.py_func.__module__ == m.__name__:

@@ -67,3 +67,20 @@ def test_in_process_threads_give_the_mosaic_of_worker_processes(town, monkeypatc
         x, y = ga[name][:], gb[name][:]
         assert np.isfinite(x).sum() > 30_000, name
         assert np.array_equal(x, y, equal_nan=True), name  # cell for cell
+
+
+@pytest.mark.cluster
+def test_the_cluster_started_while_planning_is_taken_only_when_the_plan_wants_its_kind():
+    from distributed import Client
+
+    seen = []
+    early = cluster.EarlyCluster.start(True, 2, on_ready=lambda c: seen.append(sum(c.nthreads().values())))
+    got = early.take(cluster.early_options(True, 2))
+    assert got is not None and seen == [2]
+    c, stack = got
+    with stack, Client(c) as client:
+        assert client.submit(lambda x: x + 1, 41).result() == 42
+    # a plan asking for worker processes: the early in-process cluster is closed, not handed out
+    early = cluster.EarlyCluster.start(True, 2)
+    assert early.take({}) is None and early.cluster.status.name == "closed"
+    assert cluster.same_local({}, {"memory_limit": "1GiB"}) and not cluster.same_local({}, cluster.early_options(True, 2))
