@@ -88,6 +88,7 @@ class Prepass:
         self.pending_bytes = 0.0
         self.binned = 0
         self.bytes_binned = 0.0
+        self.priority = 0  # Dask priority of the tasks submitted now (the driver's: its chunk's)
 
     def inputs(self, task) -> dict:
         """{file id: bin future} for the files of ``task`` read from the store (binning them now if
@@ -119,7 +120,7 @@ class Prepass:
                     continue
                 fut = self.noise_futures[t.key] = self.client.submit(
                     run_noise_tile, t, self.ctx, str(self.root), bins=bins,
-                    key=f"pointmill-noise-{self.token}-{t.key}", pure=False, retries=0)
+                    key=f"pointmill-noise-{self.token}-{t.key}", pure=False, retries=0, priority=self.priority)
                 self.noise_tasks += 1
             if fut is not None and getattr(fut, "status", None) != "error":
                 out.append(fut)
@@ -164,7 +165,7 @@ class Prepass:
         self.futures[ref.id] = self.client.submit(
             run_bin, BinTask(ref, tuple(windows), str(self.root), index=self.noise is not None), self.ctx.crs_wkt,
             self.ctx.transforms,
-            key=f"pointmill-bin-{self.token}-{ref.id}", pure=False, retries=0)
+            key=f"pointmill-bin-{self.token}-{ref.id}", pure=False, retries=0, priority=self.priority)
         self.remaining[ref.id] = len(chunks)
         self.share[ref.id] = est / max(1, len(chunks))
         self.pending_bytes += est

@@ -89,6 +89,7 @@ class _Driver:
         # failed; submitted again if the client reconnects, else cancelled (a resume computes them)
         self.parked: dict[str, int] = {}
         self.resubmits = 0
+        self.submitted = 0  # chunk submissions so far (their Dask priority: earlier first)
         # stage events from the workers (workers/events.py): chunk key -> stage, points read
         self.events_topic: str | None = f"pointmill-progress-{self.token}"
         self.live_stage: dict[str, str] = {}
@@ -290,11 +291,16 @@ class _Driver:
             self.live_stage.pop(a.key, None)
             self.live_read.pop(a.key, None)
         try:
+            # Dask runs tasks in the order the driver submits them (largest chunks first, see feed),
+            # each chunk with the bin and noise tasks it needs, rather than as they become ready
+            self.submitted += 1
+            if self.prepass is not None:
+                self.prepass.priority = -self.submitted
             extra = self.chunk_extra(task)
             fut = self.client.submit(execute_announced, self.chunk_fn, task, self.ctx, self.events_topic,
                                      *((extra,) if extra else ()),
                                      key=f"pointmill-{self.token}-{a.key}-{a.attempt}{suffix}", pure=False,
-                                     retries=0)
+                                     retries=0, priority=-self.submitted)
         except Exception as exc:  # noqa: BLE001 - the client closed under us ("can't send update-graph")
             if not self.watch.lost_with_scheduler():
                 raise
