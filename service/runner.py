@@ -712,7 +712,7 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
     ``workers.pipeline.run_chunk``. With neither ``client`` nor ``scheduler`` a LocalCluster
     of ``n_workers`` (default: one per core) single-threaded processes is started and closed;
     a small job (``service.cluster.SMALL_JOB_POINTS``) runs on ``n_workers`` threads of this
-    process instead, unless ``local`` is false. ``memory_limit`` (bytes or "2GiB") is the
+    process instead, unless ``local`` is false or ``memory_limit`` is given. ``memory_limit`` (bytes or "2GiB") is the
     LocalCluster's per-worker limit (Dask's default: the machine's memory shared out); a worker
     killed for memory is reported naming its chunk.
     ``cancel`` ends the job as ``cancelled``; ``stop`` halts it without a final state (the
@@ -742,7 +742,8 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
         if client is None:
             from .cluster import local_options
 
-            opts = local_options(prepared, n_workers) if scheduler is None and local else {}
+            # a memory limit asks for worker processes a nanny restarts: never threads of this process
+            opts = local_options(prepared, n_workers) if scheduler is None and local and memory_limit is None else {}
             if memory_limit is not None and scheduler is None:
                 opts["memory_limit"] = memory_limit
             client = connect(cleanup, scheduler, opts.pop("n_workers", n_workers), **opts)
