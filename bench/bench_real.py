@@ -15,7 +15,9 @@ each repeat:
 
 * ``decode``: a Python process that imports laspy and decodes every file on one core with lazrs
   (the yardstick through which PDAL's figures are converted: issue #16);
-* ``pointmill run JOB.toml`` with the noise stage off (``nonoise``) and with the defaults.
+* ``pointmill run JOB.toml`` with the noise stage off (``nonoise``) and with the defaults (each
+  run's line says whether it ran in-process on threads or on worker processes: see
+  ``service.cluster.SMALL_JOB_POINTS``; ``POINTMILL_INPROCESS_POINTS=0`` forces processes).
 
 Wall time, cpu time (user + system of the whole process tree, from ``os.wait4``) and peak
 memory (largest process of the tree; and the largest worker's, from the job report) are
@@ -300,9 +302,12 @@ def main(argv=None) -> int:
                 d["decode"] = runs[s, "decode"][-1]
                 runs.setdefault((s, m), []).append(d)
                 w = d["report"].get("extras", {}).get("worker_peak_mb")
+                how = d["report"].get("extras", {}).get("local_cluster") or {}
+                kind = (f"{how.get('threads')} threads in-process" if how.get("processes") is False else
+                        f"{how.get('workers', args.workers)} worker processes") if how else "?"
                 print(f"[{r}] {s:5s} {m:11s} wall {d['wall']:6.2f} s  cpu {d['cpu']:6.2f} s  peak {d['peak_mb']:6.0f} MB"
                       f"  ({d['wall'] / d['decode']['wall']:.2f}× decode)"
-                      + (f"  worker peak {max(w.values()):.0f} MB" if w else ""), file=sys.stderr)
+                      + (f"  worker peak {max(w.values()):.0f} MB" if w else "") + f"  [{kind}]", file=sys.stderr)
                 warn = [ln for ln in d["stderr"].splitlines() if "still alive" in ln or "Traceback" in ln]
                 if warn:
                     print("    stderr: " + " | ".join(warn[:3]), file=sys.stderr)
