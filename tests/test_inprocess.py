@@ -40,6 +40,9 @@ def test_the_threshold_follows_the_plan_and_the_environment(town, monkeypatch):
     p = prepare_job(_spec(root, db, "unused.zarr"), create_output=False)
     est = float(p.plan.tile_points().sum())
     assert 100_000 < est < cluster.SMALL_JOB_POINTS
+    # each chunk carries its share of that estimate (the driver starts the largest first)
+    tasks = list(p.plan.tasks())
+    assert [t.points for t in tasks] == [float(v) for v in p.plan.tile_points()] and min(t.points for t in tasks) > 0
     monkeypatch.delenv("POINTMILL_INPROCESS_POINTS", raising=False)
     assert cluster.is_small(p)
     assert cluster.local_options(p, 2) == {"processes": False, "n_workers": 1, "threads_per_worker": 2}
