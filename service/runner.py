@@ -89,6 +89,7 @@ class _Driver:
         # failed; submitted again if the client reconnects, else cancelled (a resume computes them)
         self.parked: dict[str, int] = {}
         self.resubmits = 0
+        self.submitted = 0  # chunk submissions so far (their Dask priority: earlier first)
         # stage events from the workers (workers/events.py): chunk key -> stage, points read
         self.events_topic: str | None = f"pointmill-progress-{self.token}"
         self.live_stage: dict[str, str] = {}
@@ -262,12 +263,17 @@ class _Driver:
             if not batch:
                 break
             known = self.ledger.lookup([t.key for t in batch])
+            todo = []
             for t in batch:
                 rec = known.get(t.key)
                 if rec is not None and rec.state.complete and rec.fingerprint == getattr(t, "fingerprint", None):
                     skipped += 1
                 else:
-                    self.buffer.append(t)
+                    todo.append(t)
+            # largest first within the batch (the plan's point estimate): the last chunks to start are
+            # the short ones, so the workers finish together instead of one waiting on the biggest tile
+            todo.sort(key=lambda t: -float(getattr(t, "points", 0.0) or 0.0))
+            self.buffer.extend(todo)
         keys = []
         while self.buffer and len(keys) < n:
             t = self.buffer.popleft()
@@ -285,11 +291,16 @@ class _Driver:
             self.live_stage.pop(a.key, None)
             self.live_read.pop(a.key, None)
         try:
+            # Dask runs tasks in the order the driver submits them (largest chunks first, see feed),
+            # each chunk with the bin and noise tasks it needs, rather than as they become ready
+            self.submitted += 1
+            if self.prepass is not None:
+                self.prepass.priority = -self.submitted
             extra = self.chunk_extra(task)
             fut = self.client.submit(execute_announced, self.chunk_fn, task, self.ctx, self.events_topic,
                                      *((extra,) if extra else ()),
                                      key=f"pointmill-{self.token}-{a.key}-{a.attempt}{suffix}", pure=False,
-                                     retries=0)
+                                     retries=0, priority=-self.submitted)
         except Exception as exc:  # noqa: BLE001 - the client closed under us ("can't send update-graph")
             if not self.watch.lost_with_scheduler():
                 raise
@@ -701,7 +712,7 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
     ``workers.pipeline.run_chunk``. With neither ``client`` nor ``scheduler`` a LocalCluster
     of ``n_workers`` (default: one per core) single-threaded processes is started and closed;
     a small job (``service.cluster.SMALL_JOB_POINTS``) runs on ``n_workers`` threads of this
-    process instead, unless ``local`` is false. ``memory_limit`` (bytes or "2GiB") is the
+    process instead, unless ``local`` is false or ``memory_limit`` is given. ``memory_limit`` (bytes or "2GiB") is the
     LocalCluster's per-worker limit (Dask's default: the machine's memory shared out); a worker
     killed for memory is reported naming its chunk.
     ``cancel`` ends the job as ``cancelled``; ``stop`` halts it without a final state (the
@@ -731,7 +742,8 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
         if client is None:
             from .cluster import local_options
 
-            opts = local_options(prepared, n_workers) if scheduler is None and local else {}
+            # a memory limit asks for worker processes a nanny restarts: never threads of this process
+            opts = local_options(prepared, n_workers) if scheduler is None and local and memory_limit is None else {}
             if memory_limit is not None and scheduler is None:
                 opts["memory_limit"] = memory_limit
             client = connect(cleanup, scheduler, opts.pop("n_workers", n_workers), **opts)

@@ -40,6 +40,9 @@ def test_the_threshold_follows_the_plan_and_the_environment(town, monkeypatch):
     p = prepare_job(_spec(root, db, "unused.zarr"), create_output=False)
     est = float(p.plan.tile_points().sum())
     assert 100_000 < est < cluster.SMALL_JOB_POINTS
+    # each chunk carries its share of that estimate (the driver starts the largest first)
+    tasks = list(p.plan.tasks())
+    assert [t.points for t in tasks] == [float(v) for v in p.plan.tile_points()] and min(t.points for t in tasks) > 0
     monkeypatch.delenv("POINTMILL_INPROCESS_POINTS", raising=False)
     assert cluster.is_small(p)
     assert cluster.local_options(p, 2) == {"processes": False, "n_workers": 1, "threads_per_worker": 2}
@@ -67,3 +70,20 @@ def test_in_process_threads_give_the_mosaic_of_worker_processes(town, monkeypatc
         x, y = ga[name][:], gb[name][:]
         assert np.isfinite(x).sum() > 30_000, name
         assert np.array_equal(x, y, equal_nan=True), name  # cell for cell
+
+
+@pytest.mark.cluster
+def test_the_cluster_started_while_planning_is_taken_only_when_the_plan_wants_its_kind():
+    from distributed import Client
+
+    seen = []
+    early = cluster.EarlyCluster.start(True, 2, on_ready=lambda c: seen.append(sum(c.nthreads().values())))
+    got = early.take(cluster.early_options(True, 2))
+    assert got is not None and seen == [2]
+    c, stack = got
+    with stack, Client(c) as client:
+        assert client.submit(lambda x: x + 1, 41).result() == 42
+    # a plan asking for worker processes: the early in-process cluster is closed, not handed out
+    early = cluster.EarlyCluster.start(True, 2)
+    assert early.take({}) is None and early.cluster.status.name == "closed"
+    assert cluster.same_local({}, {"memory_limit": "1GiB"}) and not cluster.same_local({}, cluster.early_options(True, 2))
