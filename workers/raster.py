@@ -159,17 +159,79 @@ def thin_nearest_centre(x, y, z, size: float, origin=(0.0, 0.0)):
 
     Squares are floor(X / size) of the absolute coordinates and the distance is taken
     from them too, so every chunk picks the same point; exact ties go to the lowest z, then
-    the lowest x, then y. One integer sort: square index in the high bits, the squared
-    distance to the centre (quantised to 2^-30 of the square) in the low bits.
+    the lowest x, then y. The squared distance to the centre is quantised to 2^-30 of the
+    square. In numba, one pass over a dense array of the squares (one integer sort when the
+    squares far outnumber the points); the points come out by square, x-major.
     """
-    X, Y = _abs(x, origin[0]), _abs(y, origin[1])
-    kx = np.floor(X / size).astype(np.int64)
-    ky = np.floor(Y / size).astype(np.int64)
-    fx = X / size - kx - 0.5
-    fy = Y / size - ky - 0.5
-    q = np.clip((fx * fx + fy * fy) * (2.0 ** 30 / 0.5), 0, 2.0 ** 30 - 1).astype(np.int64)
+    x = np.asarray(x, np.float64)
+    y = np.asarray(y, np.float64)
+    z = np.asarray(z, np.float64)
+    if not len(x):
+        return x, y, z
+    ox, oy = float(origin[0]), float(origin[1])
+    kx, ky, q = _thin_keys(x, y, ox, oy, float(size))
     kx -= kx.min()
     ky -= ky.min()
+    ny = int(ky.max()) + 1
+    nsq = (int(kx.max()) + 1) * ny
+    if nsq <= 4 * len(kx) + (1 << 20):
+        sel = _thin_dense(kx, ky, ny, q, x, y, z, ox, oy, nsq)
+    else:
+        sel = _thin_sorted(kx, ky, q, z, _abs(x, ox), _abs(y, oy))
+    return x[sel], y[sel], z[sel]
+
+
+@numba.njit(cache=True, nogil=True)
+def _thin_keys(x, y, ox, oy, size):
+    """Per point: its square floor(X / size), floor(Y / size) and its quantised squared distance
+    to the square's centre (the float operations of numpy's ``floor(X / size)``, ``X / size - kx
+    - 0.5`` and ``clip(d² · 2^31, 0, 2^30 − 1)``)."""
+    n = x.shape[0]
+    kx = np.empty(n, np.int64)
+    ky = np.empty(n, np.int64)
+    q = np.empty(n, np.int64)
+    top = 2.0 ** 30 - 1
+    for i in range(n):
+        ux = (x[i] + ox) / size
+        uy = (y[i] + oy) / size
+        a = math.floor(ux)
+        b = math.floor(uy)
+        fx = ux - a - 0.5
+        fy = uy - b - 0.5
+        kx[i] = np.int64(a)
+        ky[i] = np.int64(b)
+        q[i] = np.int64(min(max((fx * fx + fy * fy) * (2.0 ** 30 / 0.5), 0.0), top))
+    return kx, ky, q
+
+
+@numba.njit(cache=True, nogil=True)
+def _thin_dense(kx, ky, ny, q, x, y, z, ox, oy, nsq):
+    """Per square (kx·ny + ky < nsq) the point first in (q, z, X, Y) order; their indices, by square."""
+    best = np.full(nsq, -1, np.int64)
+    for i in range(kx.shape[0]):
+        s = kx[i] * ny + ky[i]
+        b = best[s]
+        if b < 0 or q[i] < q[b]:
+            best[s] = i
+        elif q[i] == q[b]:
+            xi, xb = x[i] + ox, x[b] + ox
+            if z[i] < z[b] or (z[i] == z[b] and (xi < xb or (xi == xb and y[i] + oy < y[b] + oy))):
+                best[s] = i
+    m = 0
+    for s in range(nsq):
+        if best[s] >= 0:
+            m += 1
+    out = np.empty(m, np.int64)
+    m = 0
+    for s in range(nsq):
+        if best[s] >= 0:
+            out[m] = best[s]
+            m += 1
+    return out
+
+
+def _thin_sorted(kx, ky, q, z, X, Y):
+    """:func:`_thin_dense` by one integer sort: the square in the high bits, ``q`` in the low 30."""
     key = (kx * (int(ky.max()) + 1) + ky) << 30 | q
     order = np.argsort(key)
     k = key[order]
@@ -183,8 +245,7 @@ def thin_nearest_centre(x, y, z, size: float, origin=(0.0, 0.0)):
         sub = order[idx]
         o2 = np.lexsort((Y[sub], X[sub], z[sub], k[idx]))
         order[idx] = sub[o2]
-    sel = order[first]
-    return x[sel], y[sel], z[sel]
+    return order[first]
 
 
 # dtm_filled values
@@ -367,12 +428,16 @@ def dtm(win: RasterWindow, x, y, z, *, max_gap: float = 50.0, max_edge: float | 
     z = np.asarray(z, np.float64)
     if len(x) == 0:
         return Dtm(out, flag)
-    if thin > 0:
-        x, y, z = thin_nearest_centre(x, y, z, thin * win.cell, win.origin)
     # only the ground points that can matter to the wanted cells (the TIN is the costliest step)
     reach = max(max_gap, max_fill) + win.cell
     lx0, lx1 = win.x0 + c0 * win.cell - reach, win.x0 + c1 * win.cell + reach
     ly1, ly0 = win.y1 - r0 * win.cell + reach, win.y1 - r1 * win.cell - reach
+    if thin > 0:
+        # thinned after a looser cut: every square that meets the box keeps all its points, so
+        # the box then holds the points a thinning of all of them keeps there
+        s = 2.0 * thin * win.cell
+        pre = (x >= lx0 - s) & (x <= lx1 + s) & (y >= ly0 - s) & (y <= ly1 + s)
+        x, y, z = thin_nearest_centre(x[pre], y[pre], z[pre], thin * win.cell, win.origin)
     keep = (x >= lx0) & (x <= lx1) & (y >= ly0) & (y <= ly1)
     x, y, z = x[keep], y[keep], z[keep]
     x, y, z = morton_dedupe(x, y, z, origin=win.origin)
