@@ -97,6 +97,32 @@ def test_noise_one_chunk_equals_nine():
     assert np.array_equal(n1, n9)
 
 
+# thresholds low enough that many verdicts are close calls: any point left out of a window shows
+_TOUCHY = dict(sor_multiplier=0.3, sor_min_ratio=1.0, low_threshold=0.2, high_threshold=0.5)
+
+
+@pytest.mark.parametrize("params", [NoiseParams(), NoiseParams(isolated=True, low_rank=3, **_TOUCHY),
+                                    NoiseParams(sor_cell=7.0, sor_window_cells=1, low_cell=0.7, low_passes=2,
+                                                **_TOUCHY)])
+def test_noise_of_a_box_equals_the_whole_run_there(params):
+    """``need``: the verdicts of the points in a box, from the points they depend on only, are those
+    of a run over every point (the noise tasks and the chunks' rest ask for their tiles only)."""
+    _, pts = _scene(size=160.0, density=3.0, seed=7, outliers=0.02)
+    ox, oy = ORIGIN[0] + 3.3, ORIGIN[1] - 1.7  # a local origin off the cells
+    x, y, z = pts["x"] - ox, pts["y"] - oy, pts["z"]
+    whole = classify_noise(x, y, z, params, origin=(ox, oy))
+    assert whole.sum() > 50
+    for box in [(40.0, 35.0, 100.0, 90.0), (-10.0, -10.0, 30.0, 170.0), (61.3, 70.0, 61.3, 75.5), (500, 500, 600, 600)]:
+        got = classify_noise(x, y, z, params, origin=(ox, oy), need=box)
+        inside = (x >= box[0]) & (x <= box[2]) & (y >= box[1]) & (y <= box[3])
+        assert np.array_equal(got[inside], whole[inside])
+        assert not got[~inside].any()
+    # a box with some noise in it
+    box = (20.0, 20.0, 120.0, 120.0)
+    inside = (x >= box[0]) & (x <= box[2]) & (y >= box[1]) & (y <= box[3])
+    assert whole[inside].sum() > 20
+
+
 @pytest.mark.parametrize("method", ["smrf", "pmf", "csf", "ptin"])
 def test_low_outliers_do_not_move_the_dtm(method):
     """Low outliers 5–50 m below ground: noise + ground filter keep the DTM within 0.05 m."""

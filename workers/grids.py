@@ -13,12 +13,32 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-__all__ = ["CellGrid", "RasterWindow", "global_cells", "sample_bilinear"]
+__all__ = ["CellGrid", "RasterWindow", "cells_near_box", "global_cells", "sample_bilinear"]
 
 
 def global_cells(v, origin: float, cell: float) -> np.ndarray:
     """Global cell indices ``floor((v + origin) / cell)`` (int64) of local coordinates ``v``."""
     return np.floor((np.asarray(v, np.float64) + origin) / cell).astype(np.int64)
+
+
+def cells_near_box(x, y, origin, cell: float, box, reach: int) -> np.ndarray:
+    """Mask of the points whose global cell (:func:`global_cells`) is within ``reach`` cells (in x and
+    in y) of a cell that meets the local box (x0, y0, x1, y1), closed: whole cells."""
+    ox, oy = float(origin[0]), float(origin[1])
+    a = global_cells(np.array([box[0], box[2]]), ox, cell)
+    b = global_cells(np.array([box[1], box[3]]), oy, cell)
+    return _cells_near(np.asarray(x, np.float64), np.asarray(y, np.float64), ox, oy, float(cell),
+                       int(a[0]) - reach, int(a[1]) + reach, int(b[0]) - reach, int(b[1]) + reach)
+
+
+@numba.njit(cache=True, nogil=True)
+def _cells_near(x, y, ox, oy, cell, c0, c1, r0, r1):
+    out = np.empty(x.shape[0], np.bool_)
+    for i in range(x.shape[0]):
+        c = np.int64(math.floor((x[i] + ox) / cell))
+        r = np.int64(math.floor((y[i] + oy) / cell))
+        out[i] = c0 <= c <= c1 and r0 <= r <= r1
+    return out
 
 
 @dataclass(frozen=True)

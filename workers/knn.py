@@ -202,12 +202,13 @@ _SLACK = 1e-6
 
 @numba.njit(cache=True, nogil=True)
 def _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, nmean, cap, jcol, out_mean, out_j,
-                 cj0, cj1):
+                 cj0, cj1, query):
     """The SOR's k-NN statistics for k <= 8, the k smallest squared distances held in
     registers (b0 <= … <= b7, branch-free insertion; for k < 8 the first 8 − k slots
     hold −inf). Writes, at row ``order[i]``, ``out_mean`` = mean of min(distance,
     ``cap``) over the ``nmean`` nearest and, when ``jcol`` >= 0, ``out_j`` = distance of
-    neighbour ``jcol`` (inf beyond ``bound``), for the points of the cell rows cj0 … cj1 − 1."""
+    neighbour ``jcol`` (inf beyond ``bound``), for the points of the cell rows cj0 … cj1 − 1
+    (only those where ``query``, in sorted order, is true, when it is not empty)."""
     b2 = bound * bound
     thr0 = np.nextafter(b2, np.inf)  # "none yet": every point within the bound gets in
     maxring = int(math.ceil((bound + _SLACK) / cell)) + 1
@@ -215,12 +216,15 @@ def _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, nmean,
     ring = np.empty(8 * maxring + 8, np.int64)
     lo_slot = 8 - k
     ninf = -np.inf
+    every = query.shape[0] == 0
     for cj in range(cj0, cj1):
         for ci in range(ncx):
             c0 = cj * ncx + ci
             s0 = start[c0]
             s1 = start[c0 + 1]
             for i in range(s0, s1):
+                if not every and not query[i]:
+                    continue
                 b0 = ninf if lo_slot > 0 else thr0
                 b1 = ninf if lo_slot > 1 else thr0
                 b2_ = ninf if lo_slot > 2 else thr0
@@ -363,10 +367,10 @@ def _scan_slab(xs, ys, zs, i, xi, yi, zi, g2, j0, j1, step, k, bd, bi):
 
 @numba.njit(cache=True, nogil=True)
 def _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, full, out_d, out_i,
-                nmean, cap, jcol, out_mean, out_j, cj0, cj1):
+                nmean, cap, jcol, out_mean, out_j, cj0, cj1, query):
     """The same search for any k, with the neighbours' indices. ``full``: write the k
     distances (inf beyond ``bound``) and original indices (−1) to row ``order[i]`` of
-    ``out_d`` / ``out_i``; otherwise what :func:`_knn8_kernel` writes."""
+    ``out_d`` / ``out_i``; otherwise what :func:`_knn8_kernel` writes (``query``: as there)."""
     b2 = bound * bound
     thr0 = np.nextafter(b2, np.inf)
     maxring = int(math.ceil((bound + _SLACK) / cell)) + 1
@@ -374,12 +378,15 @@ def _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, full, o
     bi = np.empty(k, np.int64)
     vals = np.empty(k)
     ring = np.empty(8 * maxring + 8, np.int64)
+    every = query.shape[0] == 0
     for cj in range(cj0, cj1):
         for ci in range(ncx):
             c0 = cj * ncx + ci
             s0 = start[c0]
             s1 = start[c0 + 1]
             for i in range(s0, s1):
+                if not every and not query[i]:
+                    continue
                 for t in range(k):
                     bd[t] = thr0
                     bi[t] = -1
@@ -426,12 +433,17 @@ def _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, full, o
 
 
 def _knn_run(x, y, z, k: int, bound: float, use_z: bool, full: bool, nmean: int = 0, cap: float = 0.0,
-             jcol: int = -1):
-    """Grid, sort and search for :func:`knn` and the SOR (1 <= ``k`` <= n − 1)."""
+             jcol: int = -1, query=None, corner=None):
+    """Grid, sort and search for :func:`knn` and the SOR (1 <= ``k``; fewer points: inf beyond them).
+
+    ``query`` (a mask): search for those points only (the others' rows are left unset).
+    ``corner`` (x0, y0): the local origin the distances are computed in (default: the points'
+    minimum; a caller searching a subset passes the whole set's, so that the distances keep
+    their bits)."""
     n = len(x)
     x = np.asarray(x, np.float64)
     y = np.asarray(y, np.float64)
-    x0, y0 = float(x.min()), float(y.min())
+    x0, y0 = (float(x.min()), float(y.min())) if corner is None else (float(corner[0]), float(corner[1]))
     w = max(float(x.max()) - x0, 1e-6)
     h = max(float(y.max()) - y0, 1e-6)
     # cells of ~2.5 k points: the z slab keeps the search 3-D, and fewer, fuller cells
@@ -442,18 +454,19 @@ def _knn_run(x, y, z, k: int, bound: float, use_z: bool, full: bool, nmean: int 
     px, py = x - x0, y - y0
     pz = np.asarray(z, np.float64) if use_z else np.zeros(n)
     order, start, xs, ys, zs, box = _grid_sort(px, py, pz, cell, ncx, ncy)
+    q = np.zeros(0, np.bool_) if query is None else np.asarray(query, np.bool_)[order]
     out_mean = np.empty(0 if full else n)
     out_j = np.empty(n if (jcol >= 0 and not full) else 0)
     rows = _row_bands(start, ncx, ncy, n)
     if not full and k <= 8:
         _in_threads(lambda a, b: _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, int(k), float(bound),
-                                              int(nmean), float(cap), int(jcol), out_mean, out_j, a, b), rows)
+                                              int(nmean), float(cap), int(jcol), out_mean, out_j, a, b, q), rows)
         return None, None, out_mean, out_j
     out_d = np.empty((n if full else 0, k))
     out_i = np.empty((n if full else 0, k), np.int64)
     _in_threads(lambda a, b: _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, int(k), float(bound),
                                          bool(full), out_d, out_i, int(nmean), float(cap), int(jcol), out_mean, out_j,
-                                         a, b), rows)
+                                         a, b, q), rows)
     return out_d, out_i, out_mean, out_j
 
 
@@ -506,12 +519,14 @@ def knn(x, y, z, k: int, bound: float, use_z: bool = True) -> tuple[np.ndarray, 
     return out_d, out_i
 
 
-def _knn_mean(x, y, z, k: int, bound: float, nmean: int, cap: float, jcol: int = -1):
+def _knn_mean(x, y, z, k: int, bound: float, nmean: int, cap: float, jcol: int = -1, query=None, corner=None):
     """What the SOR needs of the ``k`` nearest neighbours (3-D, within ``bound``; 1 <= k <=
     n − 1), without (n, k) arrays: per point, bit-for-bit
     ``np.minimum(d[:, :nmean], cap).mean(axis=1)`` and, when ``jcol`` >= 0, ``d[:, jcol]``,
-    where ``d`` is :func:`knn`'s distances (``cap`` <= ``bound``, ``nmean`` <= ``k``)."""
-    _, _, mean, dj = _knn_run(x, y, z, k, bound, True, False, nmean, cap, jcol)
+    where ``d`` is :func:`knn`'s distances (``cap`` <= ``bound``, ``nmean`` <= ``k``). With
+    ``query`` (a mask) only those points' values are computed (the others are unset);
+    ``corner``: see :func:`_knn_run`."""
+    _, _, mean, dj = _knn_run(x, y, z, k, bound, True, False, nmean, cap, jcol, query, corner)
     return mean, dj
 
 

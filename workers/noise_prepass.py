@@ -53,7 +53,7 @@ def run_noise_tile(task, ctx, root: str, bins: dict | None = None, skip: dict | 
         near = (chunk.x >= x0 - r) & (chunk.x <= x1 + r) & (chunk.y >= y0 - r) & (chunk.y <= y1 + r)
         sub = chunk.select(near)
         fid, pos = fid[near], pos[near]
-        noise = _classify(sub, stage)
+        noise = _classify(sub, stage, need=(x0, y0, x1, y1))  # the verdicts of the tile's points only
         own = sub.in_tile() & (fid >= 0)
         keys = _keys(fid[own], pos[own])
         order = np.argsort(keys, kind="stable")
@@ -68,12 +68,13 @@ def run_noise_tile(task, ctx, root: str, bins: dict | None = None, skip: dict | 
                 "seconds": time.perf_counter() - t0}
 
 
-def _classify(chunk, stage) -> np.ndarray:
+def _classify(chunk, stage, need=None) -> np.ndarray:
+    """The noise mask of ``chunk``'s points; with ``need`` (a local box), of the points in it only."""
     from .noise import classify_noise
 
     if not len(chunk):
         return np.zeros(0, bool)
-    return classify_noise(chunk.x, chunk.y, chunk.z, stage, origin=chunk.origin)
+    return classify_noise(chunk.x, chunk.y, chunk.z, stage, origin=chunk.origin, need=need)
 
 
 def apply_noise(chunk, positions, results, stage):
@@ -153,11 +154,12 @@ def _classify_rest(chunk, stage, todo: np.ndarray, noise: np.ndarray) -> None:
     starts = np.r_[0, np.nonzero(np.diff(g))[0] + 1, len(g)]
     for a, b in zip(starts[:-1], starts[1:]):
         mine = idx[a:b]
-        bx0, bx1 = chunk.x[mine].min() - r, chunk.x[mine].max() + r
-        by0, by1 = chunk.y[mine].min() - r, chunk.y[mine].max() + r
+        need = (chunk.x[mine].min(), chunk.y[mine].min(), chunk.x[mine].max(), chunk.y[mine].max())
+        bx0, bx1 = need[0] - r, need[2] + r
+        by0, by1 = need[1] - r, need[3] + r
         near = (chunk.x >= bx0) & (chunk.x <= bx1) & (chunk.y >= by0) & (chunk.y <= by1)
         where = np.nonzero(near)[0]
-        verdict = _classify(chunk.select(near), stage)
+        verdict = _classify(chunk.select(near), stage, need=need)
         pick = np.zeros(len(chunk), bool)
         pick[mine] = True
         noise[mine] = verdict[pick[where]]

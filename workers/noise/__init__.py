@@ -17,9 +17,11 @@ __all__ = ["NoiseParams", "classify_noise", "noise_report", "knn"]
 
 
 def classify_noise(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: NoiseParams | None = None, *,
-                   origin: tuple[float, float] = (0.0, 0.0)) -> np.ndarray:
+                   origin: tuple[float, float] = (0.0, 0.0), need=None) -> np.ndarray:
     """Boolean noise mask (True → class 7) of points in float64 local coordinates
-    (``origin``: the absolute position of local (0, 0), which places the windows)."""
+    (``origin``: the absolute position of local (0, 0), which places the windows). With ``need``
+    (a local box (x0, y0, x1, y1), closed) only the verdicts of the points in it are computed
+    (the same as without it; the others are False), and only from the points they depend on."""
     p = params or NoiseParams()
     n = len(x)
     noise = np.zeros(n, bool)
@@ -29,10 +31,10 @@ def classify_noise(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: NoisePar
     y = np.asarray(y, np.float64)
     z = np.asarray(z, np.float64)
     if p.low or p.high:
-        low, high = _low_high(x, y, z, p, origin)
+        low, high = _low_high(x, y, z, p, origin, need)
         noise |= low | high
     if p.sor or p.isolated:
-        sor, iso = _sor_isolated(x, y, z, p, origin)
+        sor, iso = _sor_isolated(x, y, z, p, origin, need)
         noise |= sor | iso
     return noise
 

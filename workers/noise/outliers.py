@@ -6,7 +6,7 @@ import math
 import numba
 import numpy as np
 
-from ..grids import CellGrid
+from ..grids import CellGrid, cells_near_box
 from ..stages.noise import NoiseStage as NoiseParams
 
 
@@ -198,14 +198,28 @@ def _outside(x, y, z, cell: float, radius: float, dz: float, rank: int, passes: 
     return flagged
 
 
-def _low_high(x, y, z, p: NoiseParams, origin=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+def _low_high(x, y, z, p: NoiseParams, origin=(0.0, 0.0), need=None) -> tuple[np.ndarray, np.ndarray]:
+    """(low, high) outliers. With ``need`` (a local box, closed), only the verdicts of the points in
+    it are computed (the others are False), from the whole cells within the tests' reach of it."""
     n = len(x)
     low = np.zeros(n, bool)
     high = np.zeros(n, bool)
     if n < 2 or not (p.low or p.high):
         return low, high
-    grid = _cell_grid(x, y, p.low_cell, origin)
     z = np.asarray(z, np.float64)
+    if need is not None:
+        c = float(p.low_cell)
+        reach = p.low_passes * max(1, math.ceil(p.low_radius / c - 1e-9))  # cells (NoiseStage.neighbourhood)
+        x = np.asarray(x, np.float64)
+        y = np.asarray(y, np.float64)
+        sub = cells_near_box(x, y, origin, c, need, reach)
+        if n - int(sub.sum()) > n // 8:  # worth a copy
+            lo, hi = _low_high(x[sub], y[sub], z[sub], p, origin)
+            inside = (x >= need[0]) & (x <= need[2]) & (y >= need[1]) & (y <= need[3])
+            low[sub] = lo
+            high[sub] = hi
+            return low & inside, high & inside
+    grid = _cell_grid(x, y, p.low_cell, origin)
     if p.low:
         low = _outside(x, y, z, p.low_cell, p.low_radius, p.low_threshold, p.low_rank, p.low_passes, grid)
     if p.high:

@@ -6,7 +6,7 @@ import math
 import numba
 import numpy as np
 
-from ..grids import CellGrid
+from ..grids import CellGrid, cells_near_box
 from ..knn import _knn_mean
 from ..stages.noise import NoiseStage as NoiseParams
 
@@ -65,7 +65,10 @@ def _local_stats(x, y, d, p: NoiseParams, cells=None, origin=(0.0, 0.0)) -> tupl
     return mu[flat], sd[flat]
 
 
-def _sor_isolated(x, y, z, p: NoiseParams, origin=(0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+def _sor_isolated(x, y, z, p: NoiseParams, origin=(0.0, 0.0), need=None) -> tuple[np.ndarray, np.ndarray]:
+    """(statistical outliers, isolated points). With ``need`` (a local box, closed), only the
+    verdicts of the points in it are computed (the others are False): the k-NN distances of
+    the points in the windows of its cells, among the points within the bound of those."""
     n = len(x)
     if n < 2 or not (p.sor or p.isolated):
         return np.zeros(n, bool), np.zeros(n, bool)
@@ -77,8 +80,37 @@ def _sor_isolated(x, y, z, p: NoiseParams, origin=(0.0, 0.0)) -> tuple[np.ndarra
     kk = int(max(1, min(k, n - 1)))  # as knn clamps k
     j = p.isolated_min_neighbours - 1
     jcol = j if (p.isolated and j < kk) else -1
+    if need is not None:
+        # the points in the windows of the cells of ``need`` (whole cells, so that their sums are those
+        # of all the points) are searched, among those within the bound of them
+        c = float(p.sor_cell)
+        w = p.sor_window_cells
+        data = cells_near_box(x, y, origin, c, need, w + math.ceil(bound / c - 1e-9))
+        xd, yd = x[data], y[data]
+        query = cells_near_box(xd, yd, origin, c, need, w)
+        sor = np.zeros(n, bool)
+        iso = np.zeros(n, bool)
+        if not query.any():
+            return sor, iso
+        corner = (float(x.min()), float(y.min()))  # the whole set's: the distances keep their bits
+        d, dist_j = _knn_mean(xd, yd, z[data], kk, bound, min(p.sor_k, kk), p.sor_max_distance, jcol,
+                              query=query, corner=corner)
+        d[~query] = 0.0  # not searched: they weigh only in windows outside ``need``
+        if jcol >= 0:
+            dist_j[~query] = 0.0
+        sd, id_ = _verdicts(xd, yd, d, dist_j, jcol, p, origin)
+        inside = (xd >= need[0]) & (xd <= need[2]) & (yd >= need[1]) & (yd <= need[3])
+        sor[data] = sd & inside
+        iso[data] = id_ & inside
+        return sor, iso
     # d = mean of min(knn distance, sor_max_distance) over the sor_k nearest, without the (n, k) arrays
     d, dist_j = _knn_mean(x, y, z, kk, bound, min(p.sor_k, kk), p.sor_max_distance, jcol)
+    return _verdicts(x, y, d, dist_j, jcol, p, origin)
+
+
+def _verdicts(x, y, d, dist_j, jcol: int, p: NoiseParams, origin) -> tuple[np.ndarray, np.ndarray]:
+    """(sor, isolated) of points with their k-NN statistics ``d`` and ``dist_j``."""
+    n = len(x)
     cells = CellGrid.of(x, y, float(p.sor_cell), pad=0, origin=origin)
     mu, sd = _local_stats(x, y, d, p, cells)
     sor = np.zeros(n, bool)
