@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 
+import numba
 import numpy as np
 from pydantic import Field
 
@@ -105,7 +106,60 @@ def smrf(x: np.ndarray, y: np.ndarray, z: np.ndarray, params: SmrfParams | None 
     if not cand.any():  # also when there are no points at all
         return np.zeros(n, bool)
     grid, zpro, slope = smrf_surface(x, y, z, params, cand, origin)
-    ze = grid.bilinear(zpro, x, y)
-    thr = params.threshold + params.scalar * grid.at_points(slope)
-    with np.errstate(invalid="ignore"):
-        return cand & (np.abs(z - ze) <= thr)
+    # |z − DEM(x, y)| <= threshold + scalar · slope, the DEM bilinear (grid.bilinear), in one pass
+    return _near_surface(np.ascontiguousarray(zpro, np.float64), np.ascontiguousarray(slope, np.float64).reshape(-1),
+                         grid.flat, np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(z, np.float64),
+                         np.asarray(cand, np.bool_), float(grid.origin[0]), float(grid.col0), float(grid.origin[1]),
+                         float(grid.row0), float(grid.cell), float(params.threshold), float(params.scalar))
+
+
+@numba.njit(cache=True, nogil=True)
+def _near_surface(g, slope, flat, x, y, z, cand, px, qx, py, qy, cell, threshold, scalar):
+    """The candidates within ``threshold + scalar · slope`` of the bilinear DEM ``g``: the arithmetic
+    of :func:`workers.grids._bilinear` (NaN cells left out) and of numpy's ``threshold + scalar ·
+    slope[flat]`` and ``abs(z − ze) <= thr``, bit for bit."""
+    h, w = g.shape
+    out = np.zeros(x.shape[0], np.bool_)
+    for i in range(x.shape[0]):
+        if not cand[i]:
+            continue
+        cx = (1.0 * x[i] + px) / cell - 0.5 - qx
+        cy = (1.0 * y[i] + py) / cell - 0.5 - qy
+        if not (math.isfinite(cx) and math.isfinite(cy)):
+            continue
+        c0 = math.floor(cx)
+        r0 = math.floor(cy)
+        tx = cx - c0
+        ty = cy - r0
+        ca = min(max(c0, 0), w - 1)
+        cb = min(max(c0 + 1, 0), w - 1)
+        ra = min(max(r0, 0), h - 1)
+        rb = min(max(r0 + 1, 0), h - 1)
+        acc = 0.0
+        ws = 0.0
+        v = g[ra, ca]
+        if v == v:
+            wt = (1 - tx) * (1 - ty)
+            acc += wt * v
+            ws += wt
+        v = g[ra, cb]
+        if v == v:
+            wt = tx * (1 - ty)
+            acc += wt * v
+            ws += wt
+        v = g[rb, ca]
+        if v == v:
+            wt = (1 - tx) * ty
+            acc += wt * v
+            ws += wt
+        v = g[rb, cb]
+        if v == v:
+            wt = tx * ty
+            acc += wt * v
+            ws += wt
+        if not ws > 1e-12:
+            continue
+        ze = acc / ws
+        thr = threshold + scalar * slope[flat[i]]
+        out[i] = abs(z[i] - ze) <= thr
+    return out
