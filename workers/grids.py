@@ -145,6 +145,25 @@ def _extreme_per_cell(x, y, z, ox, oy, c0, r0, cell, h, w, sign, out):
             out[k] = v
 
 
+@numba.njit(cache=True, nogil=True)
+def _highest_except(x, y, z, cls, skip, ox, oy, c0, r0, cell, h, w, out):
+    """:func:`_extreme_per_cell` (sign 1) of the points whose class is not ``skip``, without copying them."""
+    for i in range(x.shape[0]):
+        if cls[i] == skip:
+            continue
+        c = np.int64(math.floor((x[i] + ox) / cell)) - c0
+        r = r0 - np.int64(math.floor((y[i] + oy) / cell))
+        if not (0 <= r < h and 0 <= c < w):
+            continue
+        k = r * w + c
+        o = out[k]
+        v = z[i]
+        if o != o:
+            continue
+        if v != v or v > o:
+            out[k] = v
+
+
 @dataclass
 class CellGrid:
     """Point → cell binning of a point set at ``cell`` metres, globally aligned.

@@ -18,7 +18,7 @@ import numba
 import numpy as np
 from scipy import ndimage
 
-from .grids import RasterWindow, _extreme_per_cell, sample_bilinear  # noqa: F401 - the chunk's window, and sampling it
+from .grids import RasterWindow, _extreme_per_cell, _highest_except, sample_bilinear  # noqa: F401 - the chunk's window, and sampling it
 
 
 def _extremes(win: RasterWindow, x, y, z, sign: float, fill: float) -> np.ndarray:
@@ -34,6 +34,18 @@ def _extremes(win: RasterWindow, x, y, z, sign: float, fill: float) -> np.ndarra
 def highest(win: RasterWindow, x, y, z) -> np.ndarray:
     """Highest z per cell (NaN where a cell holds no point)."""
     return _extremes(win, x, y, z, 1.0, -np.inf)
+
+
+def highest_except(win: RasterWindow, x, y, z, cls, skip: int) -> np.ndarray:
+    """:func:`highest` of the points whose class ``cls`` is not ``skip`` (the same bits, no copies)."""
+    h, w = win.shape
+    c0, r0 = win.global_corner
+    flat = np.full(h * w, -np.inf)
+    _highest_except(np.asarray(x, np.float64), np.asarray(y, np.float64), np.asarray(z, np.float64),
+                    np.asarray(cls), int(skip), float(win.origin[0]), float(win.origin[1]), c0, r0, float(win.cell),
+                    h, w, flat)
+    flat[flat == -np.inf] = np.nan
+    return flat.reshape(h, w)
 
 
 def highest_into(win: RasterWindow, x, y, z, flat: np.ndarray) -> None:

@@ -19,8 +19,8 @@ def highest_of_valid(chunk, layers: dict, window) -> np.ndarray:
         from pointmill.workers import raster
         from pointmill.workers.chunk import CLASS_NOISE
 
-        valid = chunk.classification != CLASS_NOISE
-        top = layers[HIGHEST] = raster.highest(window, chunk.x[valid], chunk.y[valid], chunk.z[valid])
+        top = layers[HIGHEST] = raster.highest_except(window, chunk.x, chunk.y, chunk.z, chunk.classification,
+                                                      CLASS_NOISE)
     return top
 
 
