@@ -150,17 +150,21 @@ _RING1 = np.array([[-1, 0], [0, -1], [-1, -1], [1, 0], [0, 1], [-1, 1], [1, -1],
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
-def _ring_cells(ring, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1):
-    """The cells of ring ``r`` around cell (ci, cj) into ``ring``; their number."""
+def _ring_cells(ring, slots, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1):
+    """The cells of ring ``r`` around cell (ci, cj) into ``ring``; their number. For ring 1,
+    ``slots`` gets each cell's place (di + 1)·3 + dj + 1 in the 3×3 block (−1 further out)."""
     nring = 0
     if r == 1:
         sx = 1 if ex0 < ex1 else -1
         sy = 1 if ey0 < ey1 else -1
         for q in range(8):
-            ii = ci + sx * _RING1[q, 0]
-            jj = cj + sy * _RING1[q, 1]
+            di = sx * _RING1[q, 0]
+            dj = sy * _RING1[q, 1]
+            ii = ci + di
+            jj = cj + dj
             if 0 <= ii < ncx and 0 <= jj < ncy:
                 ring[nring] = jj * ncx + ii
+                slots[nring] = (di + 1) * 3 + dj + 1
                 nring += 1
         return nring
     for jj in range(max(cj - r, 0), min(cj + r, ncy - 1) + 1):
@@ -169,9 +173,23 @@ def _ring_cells(ring, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1):
         while ii <= ci + r:
             if 0 <= ii < ncx:
                 ring[nring] = jj * ncx + ii
+                slots[nring] = -1
                 nring += 1
             ii += step
     return nring
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _block_cursors(cur, start, ci, cj, ncx, ncy):
+    """Start the 3×3 block's cursors (slot (di + 1)·3 + dj + 1) at their cells' first points. The
+    points of a cell are searched in z order, so the first point of a neighbouring cell at or above
+    the one searched only ever moves up: a cursor replaces the binary search (the same index)."""
+    for dj in range(-1, 2):
+        for di in range(-1, 2):
+            ii = ci + di
+            jj = cj + dj
+            if 0 <= ii < ncx and 0 <= jj < ncy:
+                cur[(di + 1) * 3 + dj + 1] = start[jj * ncx + ii]
 
 
 @numba.njit(cache=True, nogil=True, inline="always")
@@ -214,6 +232,8 @@ def _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, nmean,
     maxring = int(math.ceil((bound + _SLACK) / cell)) + 1
     vals = np.empty(8)
     ring = np.empty(8 * maxring + 8, np.int64)
+    slots = np.full(8 * maxring + 8, -1, np.int64)
+    cur = np.zeros(9, np.int64)
     lo_slot = 8 - k
     ninf = -np.inf
     every = query.shape[0] == 0
@@ -222,6 +242,7 @@ def _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, nmean,
             c0 = cj * ncx + ci
             s0 = start[c0]
             s1 = start[c0 + 1]
+            _block_cursors(cur, start, ci, cj, ncx, ncy)
             for i in range(s0, s1):
                 if not every and not query[i]:
                     continue
@@ -277,7 +298,7 @@ def _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, nmean,
                     if reach == np.inf or r >= maxring or (reach > 0.0 and reach * reach >= b7):
                         break
                     r += 1
-                    nring = _ring_cells(ring, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1)
+                    nring = _ring_cells(ring, slots, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1)
                     for q in range(nring):
                         c = ring[q]
                         gx = max(max(box[c, 0] - xi, xi - box[c, 1]), 0.0)
@@ -288,7 +309,14 @@ def _knn8_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, nmean,
                             continue
                         a0 = start[c]
                         a1 = start[c + 1]
-                        m = _lower_bound(zs, a0, a1, zi)
+                        sl = slots[q]
+                        if sl >= 0:  # a cell of the 3×3 block: its cursor, moved up (zi never decreases)
+                            m = cur[sl]
+                            while m < a1 and zs[m] < zi:
+                                m += 1
+                            cur[sl] = m
+                        else:
+                            m = _lower_bound(zs, a0, a1, zi)
                         for j in range(m, a1):
                             dz = zs[j] - zi
                             if g2 + dz * dz >= b7:
@@ -378,12 +406,15 @@ def _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, full, o
     bi = np.empty(k, np.int64)
     vals = np.empty(k)
     ring = np.empty(8 * maxring + 8, np.int64)
+    slots = np.full(8 * maxring + 8, -1, np.int64)
+    cur = np.zeros(9, np.int64)
     every = query.shape[0] == 0
     for cj in range(cj0, cj1):
         for ci in range(ncx):
             c0 = cj * ncx + ci
             s0 = start[c0]
             s1 = start[c0 + 1]
+            _block_cursors(cur, start, ci, cj, ncx, ncy)
             for i in range(s0, s1):
                 if not every and not query[i]:
                     continue
@@ -398,6 +429,7 @@ def _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, full, o
                 r = 0
                 nring = 1
                 ring[0] = c0
+                slots[0] = 4  # the cell itself: the middle of the 3×3 block
                 while True:
                     for q in range(nring):
                         c = ring[q]
@@ -409,14 +441,21 @@ def _knn_kernel(xs, ys, zs, order, start, box, ncx, ncy, cell, k, bound, full, o
                             continue
                         a0 = start[c]
                         a1 = start[c + 1]
-                        m = _lower_bound(zs, a0, a1, zi)
+                        sl = slots[q]
+                        if sl >= 0:  # a cell of the 3×3 block: its cursor, moved up (zi never decreases)
+                            m = cur[sl]
+                            while m < a1 and zs[m] < zi:
+                                m += 1
+                            cur[sl] = m
+                        else:
+                            m = _lower_bound(zs, a0, a1, zi)
                         _scan_slab(xs, ys, zs, i, xi, yi, zi, g2, m, a1, 1, k, bd, bi)  # upwards from zi
                         _scan_slab(xs, ys, zs, i, xi, yi, zi, g2, m - 1, a0 - 1, -1, k, bd, bi)  # downwards
                     reach = _unvisited_reach(r, ci, cj, ncx, ncy, cell, ex0, ex1, ey0, ey1) - _SLACK
                     if reach == np.inf or r >= maxring or (reach > 0.0 and reach * reach >= bd[k - 1]):
                         break
                     r += 1
-                    nring = _ring_cells(ring, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1)
+                    nring = _ring_cells(ring, slots, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1)
                 o = order[i]
                 for t in range(k):
                     vals[t] = math.sqrt(bd[t]) if bd[t] <= b2 else np.inf
@@ -575,6 +614,7 @@ def _ranked_kernel(xs, ys, zs, ox, oy, order, start, box, ncx, ncy, cell, k, qpo
     for q in range(qpos.shape[0]):
         rmax = max(rmax, radii[q])
     ring = np.empty(8 * (int(math.ceil((rmax + _SLACK) / cell)) + 1) + 8, np.int64)
+    slots = np.empty(ring.shape[0], np.int64)  # unused: queries come in no z order
     for q in range(qpos.shape[0]):
         i = qpos[q]
         radius = radii[q]
@@ -613,7 +653,7 @@ def _ranked_kernel(xs, ys, zs, ox, oy, order, start, box, ncx, ncy, cell, k, qpo
             if reach == np.inf or r >= maxring or (reach > 0.0 and reach * reach > lim):
                 break
             r += 1
-            nring = _ring_cells(ring, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1)
+            nring = _ring_cells(ring, slots, r, ci, cj, ncx, ncy, ex0, ex1, ey0, ey1)
         o = qrow[q]
         out_n[o] = m
         for t in range(k):
