@@ -24,21 +24,16 @@ def global_cells(v, origin: float, cell: float) -> np.ndarray:
 def cells_near_box(x, y, origin, cell: float, box, reach: int) -> np.ndarray:
     """Mask of the points whose global cell (:func:`global_cells`) is within ``reach`` cells (in x and
     in y) of a cell that meets the local box (x0, y0, x1, y1), closed: whole cells."""
+    x = np.ascontiguousarray(x, np.float64)
+    y = np.ascontiguousarray(y, np.float64)
+    if not len(x):
+        return np.zeros(0, bool)
     ox, oy = float(origin[0]), float(origin[1])
     a = global_cells(np.array([box[0], box[2]]), ox, cell)
     b = global_cells(np.array([box[1], box[3]]), oy, cell)
-    return _cells_near(np.asarray(x, np.float64), np.asarray(y, np.float64), ox, oy, float(cell),
-                       int(a[0]) - reach, int(a[1]) + reach, int(b[0]) - reach, int(b[1]) + reach)
-
-
-@numba.njit(cache=True, nogil=True)
-def _cells_near(x, y, ox, oy, cell, c0, c1, r0, r1):
-    out = np.empty(x.shape[0], np.bool_)
-    for i in range(x.shape[0]):
-        c = np.int64(math.floor((x[i] + ox) / cell))
-        r = np.int64(math.floor((y[i] + oy) / cell))
-        out[i] = c0 <= c <= c1 and r0 <= r <= r1
-    return out
+    col, row, _, c0, r0, _, _ = _bin(x, y, ox, oy, float(cell), 0)  # the cells less (c0, r0)
+    return ((col >= a[0] - reach - c0) & (col <= a[1] + reach - c0) & (row >= b[0] - reach - r0)
+            & (row <= b[1] + reach - r0))
 
 
 @dataclass(frozen=True)
