@@ -13,12 +13,27 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
-__all__ = ["CellGrid", "RasterWindow", "global_cells", "sample_bilinear"]
+__all__ = ["CellGrid", "RasterWindow", "cells_near_box", "global_cells", "sample_bilinear"]
 
 
 def global_cells(v, origin: float, cell: float) -> np.ndarray:
     """Global cell indices ``floor((v + origin) / cell)`` (int64) of local coordinates ``v``."""
     return np.floor((np.asarray(v, np.float64) + origin) / cell).astype(np.int64)
+
+
+def cells_near_box(x, y, origin, cell: float, box, reach: int) -> np.ndarray:
+    """Mask of the points whose global cell (:func:`global_cells`) is within ``reach`` cells (in x and
+    in y) of a cell that meets the local box (x0, y0, x1, y1), closed: whole cells."""
+    x = np.ascontiguousarray(x, np.float64)
+    y = np.ascontiguousarray(y, np.float64)
+    if not len(x):
+        return np.zeros(0, bool)
+    ox, oy = float(origin[0]), float(origin[1])
+    a = global_cells(np.array([box[0], box[2]]), ox, cell)
+    b = global_cells(np.array([box[1], box[3]]), oy, cell)
+    col, row, _, c0, r0, _, _ = _bin(x, y, ox, oy, float(cell), 0)  # the cells less (c0, r0)
+    return ((col >= a[0] - reach - c0) & (col <= a[1] + reach - c0) & (row >= b[0] - reach - r0)
+            & (row <= b[1] + reach - r0))
 
 
 @dataclass(frozen=True)
@@ -122,6 +137,25 @@ def _extreme_per_cell(x, y, z, ox, oy, c0, r0, cell, h, w, sign, out):
         if o != o:
             continue
         if v != v or sign * v > sign * o:
+            out[k] = v
+
+
+@numba.njit(cache=True, nogil=True)
+def _highest_except(x, y, z, cls, skip, ox, oy, c0, r0, cell, h, w, out):
+    """:func:`_extreme_per_cell` (sign 1) of the points whose class is not ``skip``, without copying them."""
+    for i in range(x.shape[0]):
+        if cls[i] == skip:
+            continue
+        c = np.int64(math.floor((x[i] + ox) / cell)) - c0
+        r = r0 - np.int64(math.floor((y[i] + oy) / cell))
+        if not (0 <= r < h and 0 <= c < w):
+            continue
+        k = r * w + c
+        o = out[k]
+        v = z[i]
+        if o != o:
+            continue
+        if v != v or v > o:
             out[k] = v
 
 
