@@ -18,7 +18,7 @@ import struct
 
 from pointmill.errors import UnreadableFileError
 
-__all__ = ["header_problems", "storage_problems", "check_laz_chunk_table", "content_fingerprint",
+__all__ = ["vlr_table_problems", "header_problems", "storage_problems", "check_laz_chunk_table", "content_fingerprint",
            "content_hash", "MAX_COORDINATE"]
 
 _INT32 = (-(2 ** 31), 2 ** 31 - 1)
@@ -27,6 +27,31 @@ MAX_COORDINATE = 1e9
 _SAMPLE_EDGE = 65536  # bytes hashed at each end of the point data
 _SAMPLE_BLOCKS = 16  # blocks sampled in between
 _SAMPLE_BLOCK = 4096
+
+
+def vlr_table_problems(path, size: int | None = None) -> list[str]:
+    """Why the raw header's VLR counts cannot be true (empty: they can), read before laspy parses it.
+
+    laspy reads as many VLRs (54-byte headers at least) and, in LAS 1.4, EVLRs (60 bytes at
+    least) as the header counts, past the end of the file: a count of 10⁹ in a 300-byte file
+    made it build empty records for minutes, using up tens of GB, before failing.
+    """
+    size = os.path.getsize(path) if size is None else int(size)
+    with open(path, "rb") as f:
+        raw = f.read(375)
+    if len(raw) < 104 or raw[:4] != b"LASF":
+        return []  # laspy says what is wrong with it
+    header_size, = struct.unpack_from("<H", raw, 94)
+    n_vlrs, = struct.unpack_from("<I", raw, 100)
+    out = []
+    if n_vlrs and n_vlrs * 54 > size - header_size:
+        out.append(f"the header counts {n_vlrs} VLRs, but the {size}-byte file has room for "
+                   f"{max(0, size - header_size) // 54} after its {header_size}-byte header")
+    if raw[25] >= 4 and len(raw) >= 247:
+        start, n_evlrs = struct.unpack_from("<QI", raw, 235)
+        if n_evlrs and n_evlrs * 60 > size - min(start, size):
+            out.append(f"the header counts {n_evlrs} EVLRs from byte {start}, but the file ends at byte {size}")
+    return out
 
 
 def header_problems(header) -> list[str]:

@@ -18,7 +18,7 @@ from typing import Callable, Iterable, Iterator
 
 import laspy
 
-from .checks import content_fingerprint, content_hash, header_problems, storage_problems
+from .checks import content_fingerprint, content_hash, header_problems, storage_problems, vlr_table_problems
 from .db import Catalog
 
 log = logging.getLogger(__name__)
@@ -125,6 +125,8 @@ def read_header_record(path: Path, assume_crs: str | None = None, assigned_crs: 
     rec: dict = {"path": str(path), "size": st.st_size, "mtime": st.st_mtime}
     try:
         rec["fingerprint"] = fingerprint(path, st.st_size, st.st_mtime_ns)
+        if vlr := vlr_table_problems(path, st.st_size):
+            raise ValueError("; ".join(vlr))
         with laspy.open(str(path)) as reader:
             h = reader.header
             problems = header_problems(h) or storage_problems(path, h, st.st_size)

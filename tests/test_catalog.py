@@ -51,7 +51,7 @@ def test_scan_records_headers_and_quarantines_bad_files(tmp_path):
     write_las(d / "a.las", *block(500000, 5700000))
     write_las(d / "b.laz", *block(500100, 5700000, seed=1))
     write_las(d / "nocrs.las", *block(500200, 5700000, seed=2), crs=None)
-    (d / "broken.laz").write_bytes(b"LASF" + os.urandom(300))
+    (d / "broken.laz").write_bytes(b"LASF" + np.random.default_rng(5).bytes(300))  # seeded: a test is deterministic
     (d / "empty.las").write_bytes(b"")
     with Catalog(tmp_path / "c.sqlite") as cat:
         res = scan(cat, [d])
@@ -68,6 +68,25 @@ def test_scan_records_headers_and_quarantines_bad_files(tmp_path):
         # R*Tree query in lon/lat finds a and b but not the quarantined file
         ids = cat.query_lonlat((8.9, 51.0, 9.1, 52.0))
         assert {cat.get(i).path for i in ids} == {str(d / "a.las"), str(d / "b.laz")}
+
+
+def test_a_header_counting_more_vlrs_than_the_file_holds_is_quarantined_before_laspy_reads_them(tmp_path):
+    """laspy reads as many VLRs as the header counts, past the end of the file: 1.5e9 of them in
+    a 304-byte file of random bytes took minutes and 14 GB before failing (it crashed a test
+    process). The scan checks the counts against the file size first."""
+    import struct
+
+    for name, field, count in (("vlrs.las", 100, 1_500_000_000), ("evlrs.las", 243, 2_000_000_000)):
+        p = write_las(tmp_path / name, *block(500000, 5700000))
+        raw = bytearray(p.read_bytes())
+        struct.pack_into("<I", raw, field, count)
+        p.write_bytes(bytes(raw))
+    with Catalog(tmp_path / "c.sqlite") as cat:
+        q = dict(scan(cat, [tmp_path]).quarantined)
+    size = (tmp_path / "vlrs.las").stat().st_size
+    assert q[str(tmp_path / "vlrs.las")].startswith(
+        f"unreadable header: ValueError: the header counts 1500000000 VLRs, but the {size}-byte file has room for ")
+    assert "the header counts 2000000000 EVLRs from byte" in q[str(tmp_path / "evlrs.las")]
 
 
 def test_assume_crs_fills_in_missing_crs(tmp_path):
