@@ -163,6 +163,44 @@ def cost_guard():
     return Guard()
 
 
+# The longest files first (sums of their tests' durations in a whole run on the 2-core machine,
+# longest first; the rest keep their order): with ``--dist loadfile`` (and
+# ``--no-loadscope-reorder``, pyproject.toml) each process takes the next file as it nears the
+# end of its last, so the long files start at once, in both processes, and the short ones fill
+# the ends (longest processing time first). xdist's own order (files by number of tests) left a
+# long file starting last in one process while the other had finished.
+LONGEST_FIRST = (
+    "tests/test_morphology_sweep.py",
+    "tests/test_real_cluster.py",
+    "tests/test_object_store.py",
+    "tests/test_newcomer_cli.py",
+    "tests/test_schemathesis.py",
+    "tests/test_ground.py",
+    "tests/test_noise_prepass.py",
+    "tests/test_kernel_cache.py",
+    "tests/test_broken_inputs.py",
+    "tests/test_service_e2e.py",
+    "tests/test_viewer_browser.py",
+    "tests/test_seams_realdata.py",
+    "tests/test_morphology_pipeline.py",
+    "tests/test_unreadable.py",
+    "tests/test_modes.py",
+    "tests/test_dense_chunk.py",
+    "tests/test_scratch.py",
+    "tests/test_fuzz.py",
+    "tests/test_viewer.py",
+    "tests/test_overviews.py",
+    "tests/test_noise.py",
+    "tests/test_ground_realdata.py",
+    "tests/test_mosaic_format.py",
+)
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {f: i for i, f in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable: a file's order kept
+
+
 def pytest_runtest_logreport(report):
     """Each phase's duration, with the test's cost markers: in the process that reports (the
     controller under pytest-xdist, where the workers' reports arrive, or the only process)."""

@@ -18,19 +18,25 @@ import numpy as np
 
 from .synthetic import Building, Scene, Terrain, sample_points, write_tiles
 
-__all__ = ["AREA", "cube_array", "exact_morphology", "run_array", "interior_errors"]
+__all__ = ["AREA", "cube_array", "exact_morphology", "run_array", "run_arrays", "shifted_area", "interior_errors"]
 
 # a 200 m job area (four 100 m morphology cells) in EPSG:25832, one 200 m tile
 AREA = (500000.0, 5700000.0, 500200.0, 5700200.0)
 MARGIN = 30.0  # m of scene around the area: more than the morphology stage's reach
+SPACING = 600.0  # m between the areas of the scenes of one job (:func:`run_arrays`): beyond the chunks' buffers
 
 
-def _polygons(offset, rotation, b, w, extent):
+def shifted_area(k: int, spacing: float = SPACING):
+    """:data:`AREA` moved ``k * spacing`` metres east: the ``k``-th scene of a :func:`run_arrays` job."""
+    return (AREA[0] + k * spacing, AREA[1], AREA[2] + k * spacing, AREA[3])
+
+
+def _polygons(offset, rotation, b, w, extent, area=AREA):
     import shapely
     from shapely.geometry import Polygon, box
 
     period = b + w
-    ox, oy = AREA[0] + offset, AREA[1] + offset
+    ox, oy = area[0] + offset, area[1] + offset
     c, s = math.cos(math.radians(rotation)), math.sin(math.radians(rotation))
     n = int(math.hypot(extent[2] - extent[0], extent[3] - extent[1]) / period) + 3
     region = box(*extent)
@@ -46,13 +52,14 @@ def _polygons(offset, rotation, b, w, extent):
 
 
 def cube_array(offset: float = 0.0, rotation: float = 0.0, b: float = 10.0, w: float = 10.0, h: float = 10.0,
-               margin: float = MARGIN, ground: float = 150.0):
-    """(scene, polygons) of a cube array covering the area plus ``margin`` (see the module docstring).
+               margin: float = MARGIN, ground: float = 150.0, area=AREA):
+    """(scene, polygons) of a cube array covering ``area`` plus ``margin`` (see the module docstring).
 
     Blocks whose footprint leaves the scene are dropped from the scene (not from the
-    area: the margin is wider than a block)."""
-    x0, y0, x1, y1 = AREA[0] - margin, AREA[1] - margin, AREA[2] + margin, AREA[3] + margin
-    polys = [p for p in _polygons(offset, rotation, b, w, (x0, y0, x1, y1))
+    area: the margin is wider than a block). Another ``area`` (:func:`shifted_area`) gives the
+    same array, translated."""
+    x0, y0, x1, y1 = area[0] - margin, area[1] - margin, area[2] + margin, area[3] + margin
+    polys = [p for p in _polygons(offset, rotation, b, w, (x0, y0, x1, y1), area)
              if p.bounds[0] >= x0 and p.bounds[1] >= y0 and p.bounds[2] <= x1 and p.bounds[3] <= y1]
     bl = []
     for p in polys:
@@ -101,6 +108,21 @@ def run_array(scene, out_dir, density: float, directions, *, seed: int = 0, use_
     """Sample ``scene`` at ``density`` pts/m², write it as LAZ (truth classes; LAS with
     ``laz=False``: the same points, decoded faster), run the whole pipeline (catalogue scan,
     job, mosaic) over :data:`AREA` and return the morphology layers."""
+    return run_arrays([(scene, AREA)], out_dir, density, directions, seed=seed, use_classes=use_classes,
+                      noise=noise, cell=cell, mcell=mcell, tile=tile, laz=laz)[0]
+
+
+def run_arrays(scenes, out_dir, density: float, directions, *, seed: int = 0, use_classes: bool = True,
+               noise: bool = True, cell: float = 0.5, mcell: float = 100.0, tile: float = 200.0,
+               laz: bool = True) -> list[dict]:
+    """:func:`run_array` for several ``(scene, area)`` pairs in one job: each scene sampled on its
+    own (the same seed: the points of a scene alone, translated with it), all written into one
+    folder, scanned and run as one job over the box of the areas, and each area's morphology
+    cells cut out of the mosaic. The areas (e.g. :func:`shifted_area`) lie on the tile grid, far
+    enough apart that no chunk's buffer reaches another scene: each area's chunks read what they
+    read when the scene runs alone, and the seam-free pipeline gives every cell what a job of
+    that scene alone gives it. Only the areas' tiles run (``only_tiles``): a tile between, whose
+    buffer reaches a scene, would cost as much as one of them."""
     import zarr
 
     from pointmill.catalog.db import Catalog
@@ -109,19 +131,39 @@ def run_array(scene, out_dir, density: float, directions, *, seed: int = 0, use_
     from pointmill.service.spec import JobSpec
 
     out_dir = Path(out_dir)
-    pts = sample_points(scene, density=density, seed=seed, outlier_fraction=0.0)
-    write_tiles(scene, pts, out_dir / "tiles", tile=100.0, classes="truth", laz=laz)
+    for scene, _ in scenes:
+        pts = sample_points(scene, density=density, seed=seed, outlier_fraction=0.0)
+        write_tiles(scene, pts, out_dir / "tiles", tile=100.0, classes="truth", laz=laz)
+        del pts
     with Catalog(out_dir / "c.sqlite") as cat:
         scan(cat, [out_dir / "tiles"])
+    areas = [a for _, a in scenes]
+    box = (min(a[0] for a in areas), min(a[1] for a in areas), max(a[2] for a in areas), max(a[3] for a in areas))
     spec = JobSpec.parse({"catalog": str(out_dir / "c.sqlite"), "output": str(out_dir / "m.zarr"),
-                          "crs": "EPSG:25832", "area": list(AREA), "tile": tile, "cell": cell,
+                          "crs": "EPSG:25832", "area": list(box), "tile": tile, "cell": cell,
                           "products": ["dsm", "dtm", "morphology"], "noise": {"enabled": noise},
                           "morphology": {"cell": mcell, "directions": list(map(float, directions)),
                                          "use_classes": use_classes}})
-    run_serial(spec)
+    buf = spec.effective_buffer()
+    for i, a in enumerate(areas):
+        assert all(v % tile == 0 for v in a), f"area {a} is not on the {tile:g} m tile grid"
+        for b in areas[i + 1:]:  # the areas with their chunks' buffers and the scenes' margins do not meet
+            gap = max(b[0] - a[2], a[0] - b[2], b[1] - a[3], a[1] - b[3])
+            assert gap > buf + 2 * MARGIN, f"areas {a} and {b} only {gap:g} m apart"
+    tiles = {(int(round(x / tile)), int(round(y / tile))) for a in areas
+             for x in np.arange(a[0], a[2], tile) for y in np.arange(a[1], a[3], tile)}
+    done = run_serial(spec, only_tiles=tiles)
+    assert len(done) == len(tiles), (len(done), len(tiles))
     g = zarr.open_group(spec.output, mode="r")
     m = g["morphology"]  # the coarse layers live in the mosaic's morphology group
-    return {k: np.asarray(m[k][:], np.float64) for k in ("lambda_p", "lambda_f", "wall_area_index")}
+    full = {k: np.asarray(m[k][:], np.float64) for k in ("lambda_p", "lambda_f", "wall_area_index")}
+    out = []
+    for a in areas:  # north-up: row 0 is the box's north edge
+        r0, c0 = int(round((box[3] - a[3]) / mcell)), int(round((a[0] - box[0]) / mcell))
+        rs = slice(r0, r0 + int(round((a[3] - a[1]) / mcell)))
+        cs = slice(c0, c0 + int(round((a[2] - a[0]) / mcell)))
+        out.append({k: v[..., rs, cs] for k, v in full.items()})
+    return out
 
 
 def interior_errors(got: dict, lp, lf, wai) -> dict:
