@@ -56,7 +56,7 @@ class DaskCLI:
                         for i in range(n)]
         from distributed import Client
 
-        with Client(self.address, timeout="30s") as c:
+        with Client(self.address, timeout="30s", set_as_default=False) as c:
             c.wait_for_workers(n, timeout=90)
             self.worker_addresses = {v["name"]: k for k, v in c.scheduler_info()["workers"].items()}
 
@@ -169,7 +169,10 @@ class Starts:
 
         from pointmill.service.runner import ATTEMPT_TOPIC
 
-        self.client = Client(address, timeout="30s")
+        # not this process's default client: closed while the runner's client is open, a default one
+        # leaves dask's config naming the distributed scheduler when the runner's closes (it puts
+        # back what it found) and every later dask.compute in the process fails "no Client active"
+        self.client = Client(address, timeout="30s", set_as_default=False)
         self.events = []
         self.cv = threading.Condition()
         self.client.subscribe_topic(ATTEMPT_TOPIC, self._on)
