@@ -172,31 +172,37 @@ def cost_guard():
 LONGEST_FIRST = (
     "tests/test_morphology_sweep.py",
     "tests/test_real_cluster.py",
-    "tests/test_object_store.py",
     "tests/test_newcomer_cli.py",
     "tests/test_schemathesis.py",
-    "tests/test_ground.py",
-    "tests/test_noise_prepass.py",
-    "tests/test_kernel_cache.py",
+    "tests/test_object_store.py",
     "tests/test_broken_inputs.py",
+    "tests/test_ground.py",
+    "tests/test_kernel_cache.py",
     "tests/test_service_e2e.py",
-    "tests/test_viewer_browser.py",
-    "tests/test_seams_realdata.py",
-    "tests/test_morphology_pipeline.py",
-    "tests/test_unreadable.py",
-    "tests/test_modes.py",
-    "tests/test_dense_chunk.py",
+    "tests/test_noise_prepass.py",
     "tests/test_scratch.py",
+    "tests/test_pipeline.py",
+    "tests/test_morphology_pipeline.py",
+    "tests/test_viewer_browser.py",
     "tests/test_fuzz.py",
     "tests/test_viewer.py",
+    "tests/test_unreadable.py",
+    "tests/test_modes.py",
     "tests/test_overviews.py",
-    "tests/test_noise.py",
-    "tests/test_ground_realdata.py",
     "tests/test_mosaic_format.py",
+    "tests/test_seams_realdata.py",
+    "tests/test_packaging.py",
+    "tests/test_buildings.py",
+    "tests/test_ground_realdata.py",
+    "tests/test_dense_chunk.py",
+    "tests/test_realdata_ign.py",
 )
 
 
 def pytest_collection_modifyitems(config, items):
+    gone = [f for f in LONGEST_FIRST if not (config.rootpath / f).exists()]
+    if gone:
+        raise pytest.UsageError(f"tests/conftest.py LONGEST_FIRST names files that do not exist: {gone}")
     rank = {f: i for i, f in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable: a file's order kept
 
