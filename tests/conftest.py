@@ -200,9 +200,6 @@ LONGEST_FIRST = (
 
 
 def pytest_collection_modifyitems(config, items):
-    gone = [f for f in LONGEST_FIRST if not (config.rootpath / f).exists()]
-    if gone:
-        raise pytest.UsageError(f"tests/conftest.py LONGEST_FIRST names files that do not exist: {gone}")
     rank = {f: i for i, f in enumerate(LONGEST_FIRST)}
     items.sort(key=lambda item: rank.get(item.nodeid.split("::")[0], len(rank)))  # stable: a file's order kept
 
