@@ -66,12 +66,13 @@ def make_local_cluster(n_workers: int | None = None, **kwargs):
 
 
 #: a job whose chunks are expected to read at most this many points together (the plan's estimate,
-#: buffers included) runs in this process, on threads: worker processes cost seconds of start-up and
-#: ~25 % more cpu (each imports and loads the kernels, results cross process boundaries), and up to
-#: here threads were measured no slower (bench/bench_real.py: the lasR tiles, 4.1 M points read, and
-#: the IGN copies, 27.4 M). The environment variable ``POINTMILL_INPROCESS_POINTS`` overrides it (0:
-#: always worker processes).
-SMALL_JOB_POINTS = 32_000_000
+#: buffers included) runs in this process, on threads: it would spend longer starting and stopping
+#: worker processes than computing. Above it, worker processes: on a quiet machine they were as fast
+#: or faster in wall time (bench/bench_real.py, alternating: lasR tiles 5.33 s against 6.22 s, IGN
+#: copies 12.1 s against 12.7 s), though threads spend 20-35 % less cpu (no second import, no results
+#: crossing processes); and only a worker process has a nanny to enforce a memory limit and to
+#: restart it. ``POINTMILL_INPROCESS_POINTS`` overrides it (0: always worker processes).
+SMALL_JOB_POINTS = 1_000_000
 
 
 def small_job_points() -> float:
