@@ -787,9 +787,26 @@ def run_job(spec, *, prepared=None, client=None, scheduler: str | None = None, l
             try:
                 report.extras["overviews"] = finish(client)
             except Exception as exc:  # noqa: BLE001 - the tiles are written; the job fails naming the step
-                log.exception("overviews failed")
-                report.state, report.error = JobState.FAILED, f"overviews: {type(exc).__name__}: {exc}"
+                if _lost_scheduler(exc) or not drv.watch.connected():
+                    msg = (f"lost the Dask scheduler {drv.watch.address} while building the overviews: every "
+                           f"tile is written and recorded as done; the overviews are built when the job is "
+                           f"resumed (mode = 'resume')")
+                    log.error("%s", msg)
+                    report.state, report.error = JobState.FAILED, msg
+                else:
+                    log.exception("overviews failed")
+                    report.state, report.error = JobState.FAILED, f"overviews: {type(exc).__name__}: {exc}"
         return report
+
+
+def _lost_scheduler(exc: BaseException) -> bool:
+    """Whether ``exc`` (a future's, or Dask's ``FuturesCancelledError`` over several) says the
+    client cancelled the work because its scheduler went away."""
+    reasons = ("scheduler-connection-lost", "scheduler-restart")
+    if getattr(exc, "reason", None) in reasons:
+        return True
+    groups = getattr(exc, "error_groups", None) or ()
+    return any(getattr(g, "reason", None) in reasons for g in groups)
 
 
 def attach_prepass(drv: _Driver, prepared, cleanup: contextlib.ExitStack, *, enabled: bool = True,

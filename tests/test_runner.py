@@ -407,3 +407,19 @@ def test_chunks_start_largest_first(client, tmp_path):
     assert rep.state is JobState.SUCCEEDED and rep.done == 6
     started = sorted(tasks, key=lambda t: float((tmp_path / f"{t.key}.runs").read_text().split()[0]))
     assert [t.key for t in started] == ["t_1_0", "t_3_0", "t_5_0", "t_2_0", "t_0_0", "t_4_0"]
+
+
+def test_work_cancelled_with_the_scheduler_is_told_from_other_failures():
+    """The overviews run after every tile is written: when the scheduler dies then, the job says
+    it lost the scheduler (and resumes), not a bare FuturesCancelledError."""
+    from distributed.client import CancelledFuturesGroup, FuturesCancelledError, FutureCancelledError
+
+    from pointmill.service.runner import _lost_scheduler
+
+    def cancelled(reason):
+        return FuturesCancelledError([CancelledFuturesGroup([FutureCancelledError("k", reason)], reason)])
+
+    assert _lost_scheduler(cancelled("scheduler-connection-lost"))
+    assert _lost_scheduler(FutureCancelledError("k", "scheduler-restart"))
+    assert not _lost_scheduler(cancelled("lost dependencies"))
+    assert not _lost_scheduler(ValueError("a bad tile"))
